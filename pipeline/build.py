@@ -1,0 +1,59 @@
+"""``posable build``: run every stage on a session, in order, incrementally.
+
+Each stage lives in ``pipeline/stages/<stage>.py`` and exposes ``NAME`` and
+``run(context) -> StageReport``. A stage reads only the layers of the stages before it and
+writes only its own, atomically, stamped with its provenance; it skips work whose stamp
+already matches, so a rerun after a crash resumes and a rerun after no change does nothing.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.asset import AssetLayout, asset_lock, init_asset
+from pipeline.executor import Executor, make_executor
+from pipeline.session import Session, load_session
+
+STAGE_MODULES: tuple[str, ...] = ("ingest",)
+"""Stages in the order they run; later issues append theirs (markers, solve, template, ...)."""
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What a stage gets: the asset layout, the validated session and the per-item executor."""
+
+    layout: AssetLayout
+    session: Session
+    executor: Executor
+
+
+@dataclass(frozen=True)
+class StageReport:
+    """What a stage did: ``status`` is ``ran`` or ``skipped``; ``summary`` one human line."""
+
+    stage: str
+    status: str
+    summary: str
+    seconds: float = 0.0
+    details: dict | None = None
+
+
+def run_stage(name: str, context: StageContext) -> StageReport:
+    """Run one stage by name and time it."""
+    module = importlib.import_module(f"pipeline.stages.{name}")
+    started = time.perf_counter()
+    report: StageReport = module.run(context)
+    return StageReport(report.stage, report.status, report.summary, time.perf_counter() - started, report.details)
+
+
+def build(session_dir: Path, asset_dir: Path, workers: int | str | None = 1, wait: bool = False,
+          stages: tuple[str, ...] = STAGE_MODULES) -> list[StageReport]:
+    """Validate the session, bind the asset folder to it, and run ``stages`` under the asset lock."""
+    session = load_session(session_dir)
+    layout = init_asset(asset_dir, session.root)
+    context = StageContext(layout, session, make_executor(workers))
+    with asset_lock(layout, wait=wait):
+        return [run_stage(name, context) for name in stages]

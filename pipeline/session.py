@@ -1,0 +1,290 @@
+"""A scanning session as a studio hands it over: ``session.toml``, ``markerset.toml``, labels.
+
+Everything here is validated at the boundary: an unknown key, a wrong type, a missing file, a
+path that leaves the session folder, a duplicate name or an unknown reference is an
+:class:`~pipeline.errors.InputError` whose one line names the file and the key (or line).
+The formats are documented in ``docs/file-formats.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from pipeline.errors import InputError
+from pipeline.poses import DATASETS, validated_pose
+from pipeline.templates import SKELETON_TEMPLATE, load_joint_graph, read_toml
+
+SESSION_FILE = "session.toml"
+SESSION_FORMAT = 1
+SCAN_DATASETS = ("reference", *DATASETS)
+UNITS_TO_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+Name = Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9_]*$", max_length=64)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+def _relative_path(value: str) -> str:
+    """A path inside the session folder: relative, POSIX, no '..'."""
+    path = PurePosixPath(value)
+    if not value or path.is_absolute() or ".." in path.parts or "\\" in value:
+        raise ValueError(f"must be a relative path inside the session folder, got {value!r}")
+    return value
+
+
+class ScannerModel(_Strict):
+    model: str
+    heads: int = Field(ge=1, le=16)
+    pitch_horizontal_mm: float = Field(gt=0)
+    pitch_vertical_mm: float = Field(gt=0)
+    noise_mm: float | None = Field(default=None, ge=0)
+
+
+class ScanModel(_Strict):
+    name: Name
+    file: str
+    dataset: Literal["reference", "arm", "shoulder", "torso"]
+    labels: str | None = None
+    date: str | None = None
+
+    _paths = field_validator("file", "labels")(lambda v: v if v is None else _relative_path(v))
+
+
+class SessionModel(_Strict):
+    format: Literal[1]
+    name: str
+    subject: str
+    units: Literal["m", "cm", "mm"]
+    reference_scan: Name
+    markerset: str = "markerset.toml"
+    scanner: ScannerModel
+    scans: list[ScanModel] = Field(min_length=1)
+    poses: dict[Name, dict[str, float]] = Field(default_factory=dict)
+    synth: dict[str, Any] = Field(default_factory=dict)  # how a virtual session was made (informative)
+
+    _paths = field_validator("markerset")(_relative_path)
+
+
+class MarkerModel(_Strict):
+    label: Name
+    colour: str
+    joint: str
+    sets: list[Literal["arm", "shoulder", "torso"]] = Field(min_length=1)
+
+
+class MarkerSetModel(_Strict):
+    format: Literal[1]
+    colours: dict[str, Annotated[list[Annotated[int, Field(ge=0, le=255)]], Field(min_length=3, max_length=3)]]
+    markers: list[MarkerModel] = Field(min_length=1)
+
+
+def _validated(model: type[_Strict], doc: dict, path: Path) -> Any:
+    """Validate a parsed TOML document; the first problem becomes a one-line InputError."""
+    try:
+        return model.model_validate(doc)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in err["loc"]).lstrip(".")
+        if err["type"] == "extra_forbidden":
+            raise InputError(path, f"key '{loc}': unknown key") from None
+        if err["type"] == "missing":
+            raise InputError(path, f"key '{loc}': required key is missing") from None
+        got = err.get("input")
+        shown = "" if isinstance(got, dict | list) else f" (got {got!r})"
+        raise InputError(path, f"key '{loc}': {err['msg']}{shown}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# the validated, immutable session objects that stages use
+
+
+@dataclass(frozen=True)
+class ScanSpec:
+    """One scan of the session: its name, data set, PLY/OBJ file and optional hand labels."""
+
+    name: str
+    dataset: str
+    file: Path
+    labels: Path | None
+    date: str | None
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    """One skin marker: label, colour name, the skeleton joint it rides on, the data sets it is painted for."""
+
+    label: str
+    colour: str
+    joint: str
+    sets: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class MarkerSet:
+    """The session's markers and the RGB each colour name is recorded as (0-255)."""
+
+    path: Path
+    colours: dict[str, tuple[int, int, int]]
+    markers: tuple[MarkerSpec, ...]
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return tuple(m.label for m in self.markers)
+
+    def for_dataset(self, dataset: str) -> tuple[MarkerSpec, ...]:
+        """Markers painted in scans of ``dataset``; the reference scan carries all of them."""
+        if dataset == "reference":
+            return self.markers
+        return tuple(m for m in self.markers if dataset in m.sets)
+
+
+@dataclass(frozen=True)
+class ScannerSpec:
+    model: str
+    heads: int
+    pitch_horizontal_mm: float
+    pitch_vertical_mm: float
+    noise_mm: float | None
+
+
+@dataclass(frozen=True)
+class Session:
+    """A validated session folder. Paths are absolute; the folder is never written to by stages."""
+
+    root: Path
+    name: str
+    subject: str
+    units: str
+    reference_scan: str
+    scanner: ScannerSpec
+    scans: tuple[ScanSpec, ...]
+    markerset: MarkerSet
+    poses: dict[str, dict[str, float]]
+    synth: dict[str, Any]
+
+    @property
+    def metres_per_unit(self) -> float:
+        """Scale from the scanner's declared units to metres."""
+        return UNITS_TO_METRES[self.units]
+
+    def scan(self, name: str) -> ScanSpec:
+        for s in self.scans:
+            if s.name == name:
+                return s
+        raise InputError(self.root / SESSION_FILE, f"no scan named '{name}'")
+
+    @property
+    def truth_dir(self) -> Path:
+        """Ground truth of a virtual session; only ``posable evaluate`` may read it."""
+        return self.root / "truth"
+
+
+def load_markerset(path: Path, known_joints: tuple[str, ...] | None = None) -> MarkerSet:
+    """Read and validate ``markerset.toml``: unique labels, known colours and joints."""
+    model: MarkerSetModel = _validated(MarkerSetModel, read_toml(path), path)
+    if known_joints is None:
+        known_joints = tuple(j.name for j in load_joint_graph(SKELETON_TEMPLATE))
+    seen: set[str] = set()
+    for i, m in enumerate(model.markers):
+        if m.label in seen:
+            raise InputError(path, f"key 'markers[{i}].label': marker '{m.label}' is declared twice")
+        seen.add(m.label)
+        if m.colour not in model.colours:
+            raise InputError(path, f"key 'markers[{i}].colour': colour '{m.colour}' of marker '{m.label}' "
+                                   f"is not in [colours] ({', '.join(model.colours)})")
+        if m.joint not in known_joints:
+            raise InputError(path, f"key 'markers[{i}].joint': marker '{m.label}' names unknown joint "
+                                   f"'{m.joint}' (skeleton joints: {', '.join(known_joints)})")
+    return MarkerSet(
+        path=path,
+        colours={k: (v[0], v[1], v[2]) for k, v in model.colours.items()},
+        markers=tuple(MarkerSpec(m.label, m.colour, m.joint, tuple(m.sets)) for m in model.markers),
+    )
+
+
+def load_session(folder: str | Path) -> Session:
+    """Read and validate a session folder (``session.toml``, its markerset and the listed files)."""
+    root = Path(folder).resolve()
+    if not root.is_dir():
+        raise InputError(root, "session folder not found")
+    path = root / SESSION_FILE
+    model: SessionModel = _validated(SessionModel, read_toml(path), path)
+
+    scans: list[ScanSpec] = []
+    names: set[str] = set()
+    for i, s in enumerate(model.scans):
+        if s.name in names:
+            raise InputError(path, f"key 'scans[{i}].name': scan '{s.name}' is listed twice")
+        names.add(s.name)
+        file = _existing(root, s.file, path, f"scans[{i}].file")
+        labels = _existing(root, s.labels, path, f"scans[{i}].labels") if s.labels else None
+        scans.append(ScanSpec(s.name, s.dataset, file, labels, s.date))
+    if model.reference_scan not in names:
+        raise InputError(path, f"key 'reference_scan': no scan named '{model.reference_scan}' in [[scans]]")
+    reference = next(s for s in scans if s.name == model.reference_scan)
+    if reference.dataset != "reference":
+        raise InputError(path, f"key 'scans': the reference scan '{reference.name}' must have dataset = \"reference\"")
+
+    markerset = load_markerset(_existing(root, model.markerset, path, "markerset"))
+    poses = {name: validated_pose(p, f"{path}: poses.{name}") for name, p in model.poses.items()}
+    sc = model.scanner
+    return Session(
+        root=root, name=model.name, subject=model.subject, units=model.units,
+        reference_scan=model.reference_scan,
+        scanner=ScannerSpec(sc.model, sc.heads, sc.pitch_horizontal_mm, sc.pitch_vertical_mm, sc.noise_mm),
+        scans=tuple(scans), markerset=markerset, poses=poses, synth=dict(model.synth),
+    )
+
+
+def _existing(root: Path, relative: str, session_file: Path, key: str) -> Path:
+    """``root / relative`` if it is a file that stays inside ``root`` (symlinks resolved)."""
+    full = (root / relative).resolve()
+    if root not in full.parents:
+        raise InputError(session_file, f"key '{key}': path '{relative}' leaves the session folder")
+    if not full.is_file():
+        raise InputError(session_file, f"key '{key}': file '{relative}' not found")
+    return full
+
+
+def read_labels(path: Path, markerset: MarkerSet) -> dict[str, np.ndarray]:
+    """Hand labels of one scan: ``label -> (3,) float64`` position, in the scan's units.
+
+    The CSV has a header ``label,x,y,z``; one row per dot a person clicked. An unknown or
+    duplicate label, a bad number or a missing column is an InputError naming the line.
+    """
+    known = set(markerset.labels)
+    out: dict[str, np.ndarray] = {}
+    try:
+        with open(path, newline="") as handle:
+            rows = list(csv.reader(handle))
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc.strerror}") from None
+    if not rows or [c.strip() for c in rows[0]] != ["label", "x", "y", "z"]:
+        raise InputError(f"{path}:1", "expected the header 'label,x,y,z'")
+    for line, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != 4:
+            raise InputError(f"{path}:{line}", f"expected 4 columns, got {len(row)}")
+        label = row[0].strip()
+        if label not in known:
+            raise InputError(f"{path}:{line}", f"unknown marker '{label}' (not in {markerset.path.name})")
+        if label in out:
+            raise InputError(f"{path}:{line}", f"marker '{label}' is labelled twice")
+        try:
+            xyz = np.array([float(c) for c in row[1:]])
+        except ValueError:
+            raise InputError(f"{path}:{line}", f"coordinates must be numbers, got {row[1:]}") from None
+        if not all(math.isfinite(v) for v in xyz):
+            raise InputError(f"{path}:{line}", "coordinates must be finite")
+        out[label] = xyz
+    return out
