@@ -89,7 +89,8 @@ class ProcessExecutor:
 
     def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str) -> list[Outcome[T, R]]:
         results: dict[int, Outcome[T, R]] = {}
-        with _progress(label, len(items)) as progress, cf.ProcessPoolExecutor(self.workers, mp_context=_CONTEXT) as pool:
+        pool_args = {"max_workers": self.workers, "mp_context": _CONTEXT}
+        with _progress(label, len(items)) as progress, cf.ProcessPoolExecutor(**pool_args) as pool:
             futures = {pool.submit(_guarded, fn, item): i for i, item in enumerate(items)}
             for future in cf.as_completed(futures):
                 results[futures[future]] = future.result()  # internal errors propagate here

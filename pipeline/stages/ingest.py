@@ -51,7 +51,8 @@ def checked_scan(path: Path, points: np.ndarray, faces: np.ndarray, colours: np.
     area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
     degenerate = area2 <= 1e-12 * max(float(np.ptp(points, axis=0).max()), 1e-30) ** 2
     if degenerate.any():
-        raise InputError(path, f"{int(degenerate.sum())} faces have zero area (first: face {int(np.argmax(degenerate))})")
+        first = int(np.argmax(degenerate))
+        raise InputError(path, f"{int(degenerate.sum())} faces have zero area (first: face {first})")
     unique = np.unique(np.sort(faces, axis=1), axis=0)
     if len(unique) != len(faces):
         raise InputError(path, f"{len(faces) - len(unique)} faces are duplicates of others")

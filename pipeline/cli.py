@@ -1,0 +1,148 @@
+"""The ``posable`` command line: one subcommand per stage (ARCHITECTURE §6).
+
+Exit status: 0 success, 1 internal error, 2 bad input (one line naming the file and what is
+wrong, no traceback), 3 the asset is busy with another posable run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from pipeline import __version__
+from pipeline.errors import BusyError, InputError
+
+console = Console(stderr=False, highlight=False)
+log = logging.getLogger("posable")
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+# --------------------------------------------------------------------------------------------
+# subcommands
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from pipeline.executor import make_executor
+    from pipeline.synth.session import synthesize
+    from pipeline.synth.subject import parse_morph
+
+    morph = parse_morph(args.morph) if args.morph else {}
+    started = time.perf_counter()
+    summary = synthesize(args.session, args.preset, args.seed, morph, make_executor(args.workers))
+    seconds = time.perf_counter() - started
+    points = list(summary["points_per_scan"].values())
+    table = Table(title=f"virtual session {summary['root']}")
+    for column in ("preset", "scans", "held-out poses", "markers", "points per scan (min / median / max)", "seconds"):
+        table.add_column(column)
+    table.add_row(summary["preset"], str(summary["scans"]), str(summary["heldout"]), str(summary["markers"]),
+                  f"{min(points)} / {sorted(points)[len(points) // 2]} / {max(points)}", f"{seconds:.1f}")
+    console.print(table)
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from pipeline.pictures import render_request
+
+    written = render_request(Path(args.source), Path(args.out), scan=args.scan, truth=args.truth,
+                             view=args.view, width=args.width, markers=not args.no_markers)
+    console.print(f"wrote {written}")
+    return 0
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from pipeline.build import build
+
+    reports = build(Path(args.session), Path(args.asset), workers=args.workers, wait=args.wait)
+    for report in reports:
+        console.print(f"{report.stage:10s} {report.status:8s} {report.summary}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from pipeline.demo import run_demo
+
+    run_demo(Path(args.out), workers=args.workers, console=console)
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="posable",
+        description="Range scans of a person in many poses -> a posable USD digital double "
+                    "(Allen, Curless, Popovic 2002).",
+    )
+    parser.add_argument("--version", action="version", version=f"posable {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name: str, handler: Handler, help_text: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(handler=handler)
+        return p
+
+    def workers(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--workers", default="1", metavar="N",
+                       help="local worker processes for per-scan work: a number, 'auto' or 'none' (default 1)")
+
+    p = add("synth", cmd_synth, "Write a virtual scanning session (scans, markers, labels, ground truth).")
+    p.add_argument("session", metavar="SESSION", help="folder to write the session into")
+    p.add_argument("--preset", choices=("quick", "paper"), default="quick",
+                   help="quick: ~30 scans at coarse pitch; paper: Table 1's 96 scans at 5 x 2 mm")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
+    p.add_argument("--morph", default="", metavar="K=V,...",
+                   help="body shape, MakeHuman macros in [0, 1], e.g. muscle=0.8,weight=0.3")
+    workers(p)
+
+    p = add("build", cmd_build, "Run every stage on a session, incrementally (skips what is up to date).")
+    p.add_argument("session", metavar="SESSION")
+    p.add_argument("asset", metavar="ASSET")
+    p.add_argument("--wait", action="store_true", help="wait for another run on the same asset instead of failing")
+    workers(p)
+
+    p = add("render", cmd_render, "Render a scan, a true surface or the subject to a PNG (CPU ray casting).")
+    p.add_argument("source", metavar="SOURCE", help="a .ply file, or a session folder with --scan or --truth")
+    p.add_argument("--scan", help="name of a scan of the session")
+    p.add_argument("--truth", help="name of a scan or held-out pose whose true surface to draw")
+    p.add_argument("--view", default="front", help="front, back, left, right or three-quarter")
+    p.add_argument("--width", type=int, default=800, help="image width in pixels")
+    p.add_argument("--no-markers", action="store_true", help="do not draw the true marker positions")
+    p.add_argument("--out", required=True, metavar="PNG")
+
+    p = add("demo", cmd_demo, "The newcomer's first run: a quick virtual session through every stage there is.")
+    p.add_argument("out", nargs="?", default="build/demo", metavar="OUT")
+    workers(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.handler(args)
+    except InputError as exc:
+        print(f"posable {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except BusyError as exc:
+        print(f"posable {args.command}: busy: {exc}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print(f"posable {args.command}: interrupted; rerun to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

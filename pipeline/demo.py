@@ -1,0 +1,50 @@
+"""``posable demo``: the newcomer's first run, on the built-in virtual subject.
+
+Writes into ``OUT/``: ``session/`` (a quick virtual session), ``asset/`` (every stage that
+exists so far) and ``pictures/``. Each step prints what it did; the end prints the paths.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from pipeline.build import build
+from pipeline.executor import make_executor
+from pipeline.pictures import session_pictures
+from pipeline.synth.session import synthesize
+
+
+def run_demo(out: Path, workers: int | str | None = "auto", console: Console | None = None) -> dict[str, Path]:
+    """Run the demo into ``out``; returns the paths it wrote (session, asset, pictures)."""
+    console = console or Console()
+    out = out.resolve()
+    session, asset, pictures = out / "session", out / "asset", out / "pictures"
+    timings = Table(title="posable demo")
+    timings.add_column("step")
+    timings.add_column("result")
+    timings.add_column("seconds", justify="right")
+
+    started = time.perf_counter()
+    console.rule("[bold]1. virtual scanning session (posable synth --preset quick)")
+    summary = synthesize(session, "quick", seed=0, executor=make_executor(workers))
+    points = list(summary["points_per_scan"].values())
+    timings.add_row("synth", f"{summary['scans']} scans, {summary['markers']} markers, "
+                    f"{min(points)}-{max(points)} points per scan", f"{time.perf_counter() - started:.1f}")
+
+    for report in build(session, asset, workers=workers):
+        console.rule(f"[bold]{report.stage}")
+        console.print(report.summary)
+        timings.add_row(report.stage, report.summary, f"{report.seconds:.1f}")
+
+    step = time.perf_counter()
+    console.rule("[bold]pictures")
+    written = session_pictures(session, pictures)
+    timings.add_row("pictures", ", ".join(p.name for p in written), f"{time.perf_counter() - step:.1f}")
+
+    console.print(timings)
+    console.print(f"session:  {session}\nasset:    {asset}\npictures: {pictures}")
+    return {"session": session, "asset": asset, "pictures": pictures}

@@ -1,0 +1,248 @@
+"""``posable synth``: a virtual scanning session, handed over as a studio would, plus ground truth.
+
+Writes into ``SESSION/``::
+
+    session.toml     scanner, units, the scans and their data sets, named poses
+    markerset.toml   label, colour and joint of every marker
+    scans/*.ply      one binary PLY with vertex colours per scan (all four views)
+    labels/reference.csv   the dots a person would click once, on the reference scan
+    truth/           never read by the pipeline, only by ``posable evaluate`` (docs/file-formats.md)
+
+The same preset, seed and morph give the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from pipeline import __version__
+from pipeline.asset import write_text_atomically
+from pipeline.errors import InputError
+from pipeline.executor import Executor, SerialExecutor, failures
+from pipeline.formats.arrays import write_npz
+from pipeline.formats.ply import write_ply
+from pipeline.poses import POSE_PARAMETERS
+from pipeline.synth import posing
+from pipeline.synth.markerplan import MARKER_COLOURS, MarkerPlacement, place_markers
+from pipeline.synth.poseplan import SESSION_POSES, PlannedScan, heldout_poses, scan_plan
+from pipeline.synth.scanner import ScannerConfig, scan
+from pipeline.synth.subject import Subject, load_subject
+
+TRUTH_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class Preset:
+    """How a session is scanned: pitch (metres), dot size and the number of held-out poses."""
+
+    name: str
+    pitch_horizontal: float
+    pitch_vertical: float
+    dot_radius: float
+    heldout: int
+
+
+PRESETS = {
+    "paper": Preset("paper", 0.005, 0.002, 0.005, 30),  # the Cyberware WB4 of §2.1
+    # Coarser pitch so the whole demo runs in minutes; dots grow so each still spans several samples.
+    "quick": Preset("quick", 0.007, 0.003, 0.0065, 12),
+}
+NOISE_SIGMA = 0.0005
+VISIBLE_FRACTION = 0.5
+"""A marker counts as visible when one view recorded at least this share of its dot's samples."""
+
+
+def scanned_height_range(subject: Subject) -> tuple[float, float]:
+    """The upper body, hips to the top of the head: (y_min, y_max) metres in the neutral pose."""
+    neutral = posing.posed_points(subject, {})
+    hips = subject.bone_heads[subject.bone_names.index("spine05"), 1]
+    return float(hips - 0.05), float(neutral[:, 1].max() + 0.01)
+
+
+@dataclass(frozen=True)
+class ScanJob:
+    """Everything one worker needs to scan one pose (picklable)."""
+
+    root: Path
+    index: int
+    plan: PlannedScan
+    morph: dict[str, float]
+    seed: int
+    config: ScannerConfig
+    placement: MarkerPlacement
+    painted: np.ndarray = field(repr=False)
+
+
+def _expected_dot_samples(config: ScannerConfig) -> float:
+    return np.pi * config.dot_radius**2 / (config.pitch_horizontal * config.pitch_vertical)
+
+
+def _scan_one(job: ScanJob) -> dict[str, Any]:
+    """Pose the subject, scan it, write the PLY and the scan's truth; returns a summary."""
+    subject = load_subject(job.morph)
+    points = posing.posed_points(subject, job.plan.pose)
+    markers = job.placement.positions(points, subject.triangles)
+    colours = np.array([MARKER_COLOURS[c] for c in job.placement.colours], dtype=np.uint8)
+    painted = np.flatnonzero(job.painted)
+    rng = np.random.default_rng([job.seed, job.index])
+    result = scan(points, subject.triangles, markers[painted], colours[painted], job.config, rng)
+
+    comments = (f"posable {__version__} virtual scanner", f"scan {job.plan.name}", f"dataset {job.plan.dataset}",
+                f"pitch_mm {job.config.pitch_horizontal * 1000:g} {job.config.pitch_vertical * 1000:g}",
+                "units m")
+    write_ply(job.root / "scans" / f"{job.plan.name}.ply", result.points, result.faces, result.colours, comments)
+
+    # Visibility and the clicked position of each painted dot, from the samples within its radius.
+    counts = np.zeros(len(markers), dtype=np.int64)
+    clicked = np.full((len(markers), 3), np.nan)
+    for m in painted:
+        near = np.linalg.norm(result.points - markers[m], axis=1) <= job.config.dot_radius
+        if near.any():
+            counts[m] = np.bincount(result.view[near]).max()
+            clicked[m] = result.points[near].mean(axis=0)
+    visible = counts >= VISIBLE_FRACTION * _expected_dot_samples(job.config)
+
+    joints = posing.joint_centres(subject, job.plan.pose)
+    write_npz(job.root / "truth" / "scans" / f"{job.plan.name}.npz", {
+        "surface": points.astype(np.float32),
+        "joint_centres": np.array([joints[n] for n in sorted(joints)]),
+        "markers": markers,
+        "marker_painted": job.painted,
+        "marker_visible": visible,
+        "marker_samples": counts,
+    })
+    return {"name": job.plan.name, "points": len(result.points), "faces": len(result.faces),
+            "painted": len(painted), "visible": int(visible.sum()), "clicked": clicked, "visible_mask": visible,
+            "joint_names": sorted(joints)}
+
+
+def synthesize(root: str | os.PathLike[str], preset: str = "quick", seed: int = 0,
+               morph: dict[str, float] | None = None, executor: Executor | None = None,
+               only: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Write a complete virtual session into ``root``; returns a summary (sizes, marker counts).
+
+    ``preset`` is ``"quick"`` or ``"paper"``; ``morph`` the subject's body shape
+    (:func:`pipeline.synth.subject.parse_morph`). ``only`` restricts the scans to those names
+    (the reference scan is always kept): a small session for tests. Existing files are replaced.
+    """
+    if preset not in PRESETS:
+        raise InputError("--preset", f"unknown preset '{preset}' (known: {', '.join(PRESETS)})")
+    spec = PRESETS[preset]
+    out = Path(root).resolve()
+    executor = executor or SerialExecutor()
+    subject = load_subject(morph or {})
+    rng = np.random.default_rng(seed)
+    y_min, y_max = scanned_height_range(subject)
+    config = ScannerConfig(y_min=y_min, y_max=y_max, pitch_horizontal=spec.pitch_horizontal,
+                           pitch_vertical=spec.pitch_vertical, noise_sigma=NOISE_SIGMA, dot_radius=spec.dot_radius)
+    placement = place_markers(subject.rest_points, subject.triangles, subject.weights, subject.bone_names,
+                              y_min + 0.02, spec.dot_radius, rng)
+    full_plan = scan_plan(preset)
+    # Seeds follow the scan's place in the full plan, so a scan's bytes do not depend on ``only``.
+    keep = [i for i, s in enumerate(full_plan) if only is None or s.name in only or s.dataset == "reference"]
+    plan = [full_plan[i] for i in keep]
+    heldout = heldout_poses(preset, spec.heldout, rng)
+
+    jobs = []
+    for i, planned in zip(keep, plan, strict=True):
+        painted = np.array([planned.dataset == "reference" or planned.dataset in s for s in placement.sets])
+        jobs.append(ScanJob(out, i, planned, dict(subject.morph), seed, config, placement, painted))
+    outcomes = executor.map(_scan_one, jobs, label=f"scanning {len(jobs)} poses")
+    if errors := failures(outcomes):
+        raise errors[0]
+    summaries = [o.value for o in outcomes]
+
+    _write_markerset(out / "markerset.toml", placement)
+    _write_reference_labels(out / "labels" / "reference.csv", placement, summaries[0])
+    _write_session_toml(out / "session.toml", preset, seed, subject, spec, plan)
+    _write_truth(out / "truth", preset, seed, subject, placement, plan, heldout, summaries[0]["joint_names"])
+    return {
+        "root": str(out), "preset": preset, "scans": len(plan), "heldout": len(heldout),
+        "points_per_scan": {s["name"]: s["points"] for s in summaries},
+        "markers": len(placement.labels),
+        "visible_markers": {s["name"]: (s["visible"], s["painted"]) for s in summaries},
+    }
+
+
+def _write_markerset(path: Path, placement: MarkerPlacement) -> None:
+    doc = {
+        "format": 1,
+        "colours": {name: list(rgb) for name, rgb in MARKER_COLOURS.items()},
+        "markers": [{"label": lab, "colour": col, "joint": joint, "sets": list(sets)}
+                    for lab, col, joint, sets in zip(placement.labels, placement.colours, placement.joints,
+                                                     placement.sets, strict=True)],
+    }
+    header = "# Skin markers of the virtual subject (posable synth). Format: docs/file-formats.md\n"
+    write_text_atomically(path, header + tomli_w.dumps(doc))
+
+
+def _write_reference_labels(path: Path, placement: MarkerPlacement, reference: dict[str, Any]) -> None:
+    """The reference scan's hand labels: each visible dot where a person would click it (its centre)."""
+    rows = ["label,x,y,z"]
+    for m, label in enumerate(placement.labels):
+        if reference["visible_mask"][m]:
+            x, y, z = reference["clicked"][m]
+            rows.append(f"{label},{x:.6f},{y:.6f},{z:.6f}")
+    write_text_atomically(path, "\n".join(rows) + "\n")
+
+
+def _write_session_toml(path: Path, preset: str, seed: int, subject: Subject, spec: Preset,
+                        plan: list[PlannedScan]) -> None:
+    doc = {
+        "format": 1,
+        "name": f"virtual-{preset}-seed{seed}",
+        "subject": "MakeHuman hm08 virtual subject (posable synth)",
+        "units": "m",
+        "reference_scan": "reference",
+        "markerset": "markerset.toml",
+        "scanner": {"model": "posable virtual WB4 (4 heads)", "heads": 4,
+                    "pitch_horizontal_mm": spec.pitch_horizontal * 1000,
+                    "pitch_vertical_mm": spec.pitch_vertical * 1000,
+                    "noise_mm": NOISE_SIGMA * 1000},
+        "synth": {"preset": preset, "seed": seed, "morph": dict(sorted(subject.morph.items())),
+                  "dot_radius_mm": spec.dot_radius * 1000,
+                  "posable": __version__},
+        "scans": [{"name": s.name, "file": f"scans/{s.name}.ply", "dataset": s.dataset,
+                   **({"labels": "labels/reference.csv"} if s.dataset == "reference" else {})} for s in plan],
+        "poses": {name: {k: float(v) for k, v in pose.items()} for name, pose in SESSION_POSES.items()},
+    }
+    header = "# A virtual scanning session written by 'posable synth'. Format: docs/file-formats.md\n"
+    write_text_atomically(path, header + tomli_w.dumps(doc))
+
+
+def _write_truth(folder: Path, preset: str, seed: int, subject: Subject, placement: MarkerPlacement,
+                 plan: list[PlannedScan], heldout: list[tuple[str, dict[str, float]]], joint_names: list[str]) -> None:
+    for name, pose in heldout:
+        points = posing.posed_points(subject, pose)
+        joints = posing.joint_centres(subject, pose)
+        write_npz(folder / "heldout" / f"{name}.npz", {
+            "surface": points.astype(np.float32),
+            "joint_centres": np.array([joints[n] for n in joint_names]),
+            "markers": placement.positions(points, subject.triangles),
+        })
+    write_npz(folder / "subject.npz", {
+        "rest_points": subject.rest_points,
+        "triangles": subject.triangles,
+        "quads": subject.faces,
+        "marker_triangle": placement.triangle,
+        "marker_barycentric": placement.barycentric,
+    })
+    index = {
+        "format": TRUTH_FORMAT,
+        "preset": preset,
+        "seed": seed,
+        "morph": dict(sorted(subject.morph.items())),
+        "pose_parameters": list(POSE_PARAMETERS),
+        "joint_names": joint_names,
+        "marker_labels": list(placement.labels),
+        "scans": {s.name: {"dataset": s.dataset, "pose": s.pose} for s in plan},
+        "heldout": {name: {"pose": pose} for name, pose in heldout},
+    }
+    write_text_atomically(folder / "truth.json", json.dumps(index, indent=1, sort_keys=True) + "\n")

@@ -1,0 +1,155 @@
+"""The virtual scan session: scans on the true surface, occlusion holes, marker dots, determinism."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pipeline.core.closest import distance_to_mesh
+from pipeline.formats.meshes import read_scan_mesh
+from pipeline.session import load_session, read_labels
+from pipeline.synth.markerplan import MARKER_COLOURS
+from pipeline.synth.session import NOISE_SIGMA, synthesize
+
+SCANS = ("arm_12", "shoulder_05", "torso_01")  # elbow bent 130 deg; arm lowered 45 deg; torso twisted
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("virtual") / "session"
+    synthesize(root, "quick", seed=3, only=SCANS)
+    return root
+
+
+def _truth(session: Path, scan: str) -> dict[str, np.ndarray]:
+    with np.load(session / "truth" / "scans" / f"{scan}.npz") as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_session_is_valid_and_complete(session):
+    s = load_session(session)
+    assert [x.name for x in s.scans] == ["reference", *SCANS]
+    assert {x.dataset for x in s.scans} == {"reference", "arm", "shoulder", "torso"}
+    assert len(s.markerset.for_dataset("arm")) == 48 and len(s.markerset.for_dataset("torso")) == 90
+    assert set(s.poses) >= {"reach", "shrug", "twist"}
+    labels = read_labels(s.scan("reference").labels, s.markerset)
+    assert len(labels) >= 0.7 * len(s.markerset.markers)  # the rest are occluded or grazing
+    truth = json.loads((session / "truth" / "truth.json").read_text())
+    assert len(truth["heldout"]) >= 12 and truth["scans"]["arm_12"]["pose"]["l_elbow_bend"] == 130
+
+
+def test_scan_points_lie_on_true_surface(session):
+    with np.load(session / "truth" / "subject.npz") as subject:
+        triangles = subject["triangles"]
+    for scan in ("reference", "torso_01"):
+        mesh = read_scan_mesh(session / "scans" / f"{scan}.ply")
+        sample = mesh.points[:: max(1, len(mesh.points) // 3000)]
+        distance, _ = distance_to_mesh(sample, _truth(session, scan)["surface"].astype(np.float64), triangles)
+        # Range noise is along the laser ray; float32 storage adds ~1e-7 m.
+        assert np.percentile(distance, 99.9) < 4 * NOISE_SIGMA + 1e-5, scan
+        assert 0.3 * NOISE_SIGMA < np.std(distance) < 1.5 * NOISE_SIGMA
+
+
+def _coverage_near(scan_points: np.ndarray, surface: np.ndarray, centre: np.ndarray, radius: float) -> float:
+    """Share of the true surface's vertices within ``radius`` of ``centre`` with a scan sample nearby."""
+    ids = np.flatnonzero(np.linalg.norm(surface - centre, axis=1) < radius)
+    return float((cKDTree(scan_points).query(surface[ids], distance_upper_bound=0.012)[0] < np.inf).mean())
+
+
+def test_occluded_creases_become_holes(session):
+    """The inside of a bent elbow and the armpit of an arm held at the side are not scanned."""
+    from pipeline.synth import posing
+    from pipeline.synth.scanner import ScannerConfig, scan
+    from pipeline.synth.session import PRESETS, scanned_height_range
+    from pipeline.synth.subject import load_subject
+
+    subject = load_subject({})
+    truth = json.loads((session / "truth" / "truth.json").read_text())
+    coverage = {}
+    for name in ("reference", "arm_12"):
+        elbow = posing.joint_centres(subject, truth["scans"][name]["pose"])["lowerarm01.L"]
+        points = read_scan_mesh(session / "scans" / f"{name}.ply").points
+        coverage[name] = _coverage_near(points, _truth(session, name)["surface"].astype(np.float64), elbow, 0.08)
+    assert coverage["arm_12"] < coverage["reference"] - 0.15, coverage  # elbow bent 130 degrees
+
+    quick = PRESETS["quick"]
+    y_min, y_max = scanned_height_range(subject)
+    config = ScannerConfig(y_min=y_min, y_max=y_max, pitch_horizontal=quick.pitch_horizontal,
+                           pitch_vertical=quick.pitch_vertical)
+    # The armpit (skin within 5 cm of a point 6 cm below the shoulder joint, chosen at neutral)
+    # with the arm lowered to the side: the scanner's laser reaches little of it.
+    neutral = posing.posed_points(subject, {})
+    axilla = np.linalg.norm(neutral - (posing.joint_centres(subject, {})["upperarm01.L"] - [0, 0.06, 0]), axis=1) < 0.05
+    down = {"l_shoulder_abduction": -80.0}
+    surface = posing.posed_points(subject, down)
+    result = scan(surface, subject.triangles, np.zeros((0, 3)), np.zeros((0, 3), np.uint8), config,
+                  np.random.default_rng(0))
+    hit = np.zeros(len(surface), bool)
+    hit[subject.triangles[result.triangle].ravel()] = True  # vertices of the triangles the laser hit
+    from pipeline.synth.subject import region_vertices
+
+    torso = region_vertices(subject, "torso")
+    assert axilla.sum() >= 10
+    assert hit[axilla].mean() < 0.5 * hit[torso].mean(), (hit[axilla].mean(), hit[torso].mean())
+
+
+def test_visible_marker_dots_have_their_colour(session):
+    s = load_session(session)
+    for scan in ("reference", "arm_12"):
+        truth = _truth(session, scan)
+        mesh = read_scan_mesh(session / "scans" / f"{scan}.ply")
+        tree = cKDTree(mesh.points)
+        visible = np.flatnonzero(truth["marker_visible"])
+        assert len(visible) >= 0.35 * truth["marker_painted"].sum()  # arms are often occluded
+        radius = s.synth["dot_radius_mm"] / 1000
+        for m in visible:
+            near = tree.query_ball_point(truth["markers"][m], r=radius * 0.8)
+            rgb = np.array(MARKER_COLOURS[s.markerset.markers[m].colour], dtype=np.float64)
+            colour_error = np.abs(mesh.colours[near].astype(np.float64) - rgb).max(axis=1)
+            assert (colour_error < 40).mean() > 0.5, (scan, s.markerset.markers[m].label)
+        unpainted = np.flatnonzero(~truth["marker_painted"])
+        for m in unpainted[:10]:  # torso markers are not painted in an arm scan
+            near = tree.query_ball_point(truth["markers"][m], r=radius * 0.5)
+            rgb = np.array(MARKER_COLOURS[s.markerset.markers[m].colour], dtype=np.float64)
+            assert not near or (np.abs(mesh.colours[near] - rgb).max(axis=1) < 40).mean() < 0.5
+
+
+def test_same_seed_same_bytes(session, tmp_path):
+    again = tmp_path / "again"
+    synthesize(again, "quick", seed=3, only=("torso_01",))
+    for rel in ("scans/reference.ply", "scans/torso_01.ply", "markerset.toml", "labels/reference.csv",
+                "truth/scans/torso_01.npz", "truth/heldout/heldout_01.npz", "truth/subject.npz"):
+        assert (again / rel).read_bytes() == (session / rel).read_bytes(), rel
+    other = tmp_path / "other"
+    synthesize(other, "quick", seed=4, only=("torso_01",))
+    assert (other / "scans/torso_01.ply").read_bytes() != (session / "scans/torso_01.ply").read_bytes()
+
+
+def test_cli_rejects_bad_morph(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "synth", str(tmp_path / "s"), "--morph",
+                           "muscle=7"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "muscle" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_distance_to_mesh_matches_brute_force():
+    rng = np.random.default_rng(0)
+    vertices = rng.normal(size=(30, 3))
+    triangles = rng.integers(0, 30, size=(20, 3))
+    triangles = triangles[(triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2])
+                          & (triangles[:, 0] != triangles[:, 2])]
+    points = rng.normal(size=(200, 3)) * 2
+    distance, _ = distance_to_mesh(points, vertices, triangles, candidates=len(triangles))
+    # Brute force: dense barycentric sampling of every triangle bounds the distance from above.
+    u, v = np.meshgrid(np.linspace(0, 1, 60), np.linspace(0, 1, 60))
+    keep = u + v <= 1
+    bary = np.stack([1 - u[keep] - v[keep], u[keep], v[keep]], axis=1)
+    samples = np.einsum("sk,tkd->tsd", bary, vertices[triangles]).reshape(-1, 3)
+    dense = cKDTree(samples).query(points)[0]
+    assert np.all(distance <= dense + 1e-12)
+    assert np.all(dense - distance < 0.05)
