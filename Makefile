@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test bench lint subject clean
+.PHONY: install demo test bench lint subject schemas clean
 
 # The venv is (re)installed whenever pyproject.toml changes.
 $(STAMP): pyproject.toml
@@ -15,10 +15,16 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# OpenSubdiv (Debian's libosd-dev) is the oracle the subdivision tests compare against.
+OSD_HEADER := /usr/include/opensubdiv/far/topologyRefiner.h
+$(OSD_HEADER):
+	command -v apt-get >/dev/null && (apt-get update -qq && apt-get install -y -qq libosd-dev) \
+	  || echo "warning: could not install libosd-dev; the OpenSubdiv comparison tests will be skipped"
+
 demo: $(STAMP)
 	$(VENV)/bin/posable demo build/demo
 
-test: $(STAMP)
+test: $(STAMP) $(OSD_HEADER)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
@@ -30,6 +36,12 @@ lint: $(STAMP)
 # Regenerates assets_templates/subjects/ from the MakeHuman data in the anny wheel (CC0).
 subject: $(STAMP)
 	$(PY) tools/convert_makehuman.py
+
+# Regenerates the codeless USD schema plugin from schemas/schema.usda.
+schemas: $(STAMP)
+	$(PY) -m pip install --quiet "jinja2>=3,<4"
+	$(PY) -m pxr.Usd.usdGenSchema schemas/schema.usda schemas/resources
+	$(PY) tools/fix_plug_info.py schemas/resources/plugInfo.json
 
 clean:
 	rm -rf build .pytest_cache

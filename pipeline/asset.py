@@ -4,7 +4,8 @@ This module is the only place that knows where things live inside an asset (ARCH
 
     asset/
     ├─ posable.json              which session the asset is built from
-    ├─ scans/<scan>.usdc         ingest, markers
+    ├─ scans/<scan>.usdc         ingest
+    ├─ scans/<scan>.markers.usda markers (sublayers the scan)
     ├─ rig/skeleton.usda         solve
     ├─ template/cage.usda        template
     ├─ displacement/<scan>.exr   displace
@@ -174,9 +175,10 @@ def layer_is_current(path: str | os.PathLike[str], provenance: Provenance) -> bo
 def save_stage_atomically(stage: Any, path: str | os.PathLike[str], provenance: Provenance) -> None:
     """Stamp ``stage``'s root layer with ``provenance`` and export it to ``path`` atomically.
 
-    ``stage`` is a ``Usd.Stage`` (usually in memory); the file format follows the suffix.
+    ``stage`` is a ``Usd.Stage`` (usually in memory) or an ``Sdf.Layer``; the file format
+    follows the suffix.
     """
-    layer = stage.GetRootLayer()
+    layer = stage.GetRootLayer() if hasattr(stage, "GetRootLayer") else stage
     data = dict(layer.customLayerData)
     data["posable"] = provenance.as_dict()
     layer.customLayerData = data
@@ -210,6 +212,10 @@ class AssetLayout:
 
     def scan_layer(self, scan: str) -> Path:
         return self.scans_dir / f"{scan}.usdc"
+
+    def markers_layer(self, scan: str) -> Path:
+        """The markers of a scan; sublayers :meth:`scan_layer`."""
+        return self.scans_dir / f"{scan}.markers.usda"
 
     @property
     def skeleton_layer(self) -> Path:

@@ -19,7 +19,7 @@ from rich.table import Table
 from pipeline import __version__
 from pipeline.errors import BusyError, InputError
 
-console = Console(stderr=False, highlight=False)
+console = Console(stderr=False, highlight=False, soft_wrap=True)
 log = logging.getLogger("posable")
 
 Handler = Callable[[argparse.Namespace], int]
@@ -63,6 +63,69 @@ def cmd_build(args: argparse.Namespace) -> int:
     reports = build(Path(args.session), Path(args.asset), workers=args.workers, wait=args.wait)
     for report in reports:
         console.print(f"{report.stage:10s} {report.status:8s} {report.summary}")
+    return 0
+
+
+def _run_one_stage(args: argparse.Namespace, stage: str):
+    from pipeline.asset import open_asset
+    from pipeline.build import build
+
+    layout, session_dir = open_asset(args.asset)
+    (report,) = build(session_dir, layout.root, workers=args.workers, wait=args.wait, stages=(stage,))
+    console.print(f"{report.stage} {report.status}: {report.summary} ({report.seconds:.1f} s)")
+    return layout, session_dir
+
+
+def cmd_ingest(args: argparse.Namespace) -> int:
+    _run_one_stage(args, "ingest")
+    return 0
+
+
+def cmd_markers(args: argparse.Namespace) -> int:
+    from pipeline.session import load_session
+    from pipeline.usd.markers import read_markers
+
+    layout, session_dir = _run_one_stage(args, "markers")
+    session = load_session(session_dir)
+    table = Table(title="markers per scan")
+    for column in ("scan", "data set", "found", "labelled", "doubtful", "unlabelled", "missing"):
+        table.add_column(column, justify="left" if column in ("scan", "data set") else "right")
+    for scan in session.scans:
+        records = read_markers(layout.markers_layer(scan.name))
+        status = [r.status for r in records]
+        painted = len(session.markerset.for_dataset(scan.dataset))
+        table.add_row(scan.name, scan.dataset, str(len(records)), str(status.count("labelled")),
+                      str(status.count("doubtful")), str(status.count("unlabelled")),
+                      str(painted - status.count("labelled")))
+    console.print(table)
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from pipeline.asset import open_asset, write_text_atomically
+    from pipeline.evaluate import evaluate
+    from pipeline.session import load_session
+
+    layout, session_dir = open_asset(args.asset)
+    session = load_session(session_dir)
+    truth = Path(args.truth) if args.truth else session.truth_dir
+    result = evaluate(layout, session, truth)
+    if args.json:
+        write_text_atomically(args.json, json.dumps(result, indent=2, sort_keys=True) + "\n")
+    m = result["markers"]
+    table = Table(title="evaluation against the virtual session's truth")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for name, value in (("markers recall", f"{m['recall']:.4f}"), ("markers precision", f"{m['precision']:.4f}"),
+                        ("marker position error mean / p95 (mm)",
+                         f"{m['position_error_mm']['mean']:.2f} / {m['position_error_mm']['p95']:.2f}"),
+                        ("label accuracy", f"{m['label_accuracy']:.4f}"),
+                        ("labelled / doubtful / unlabelled dots",
+                         f"{m['labelled']} / {m['doubtful']} / {m['unlabelled']}")):
+        table.add_row(name, value)
+    console.print(table)
     return 0
 
 
@@ -110,6 +173,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("asset", metavar="ASSET")
     p.add_argument("--wait", action="store_true", help="wait for another run on the same asset instead of failing")
     workers(p)
+
+    for name, handler, text in (
+        ("ingest", cmd_ingest, "Run the ingest stage: the session's scans into USD (asset/scans/*.usdc)."),
+        ("markers", cmd_markers, "Run the markers stage (find and label marker dots) and print a table per scan."),
+    ):
+        p = add(name, handler, text)
+        p.add_argument("asset", metavar="ASSET", help="an asset folder made by 'posable build'")
+        p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")
+        workers(p)
+
+    p = add("evaluate", cmd_evaluate, "Measure an asset against a virtual session's ground truth.")
+    p.add_argument("asset", metavar="ASSET")
+    p.add_argument("--truth", metavar="DIR", help="the truth folder (default: the session's truth/)")
+    p.add_argument("--json", metavar="FILE", help="also write every figure to FILE as JSON")
 
     p = add("render", cmd_render, "Render a scan, a true surface or the subject to a PNG (CPU ray casting).")
     p.add_argument("source", metavar="SOURCE", help="a .ply file, or a session folder with --scan or --truth")

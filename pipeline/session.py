@@ -83,6 +83,7 @@ class MarkerModel(_Strict):
 
 class MarkerSetModel(_Strict):
     format: Literal[1]
+    dot_radius_mm: float = Field(default=5.0, gt=0, le=50)
     colours: dict[str, Annotated[list[Annotated[int, Field(ge=0, le=255)]], Field(min_length=3, max_length=3)]]
     markers: list[MarkerModel] = Field(min_length=1)
 
@@ -130,11 +131,12 @@ class MarkerSpec:
 
 @dataclass(frozen=True)
 class MarkerSet:
-    """The session's markers and the RGB each colour name is recorded as (0-255)."""
+    """The session's markers, the RGB each colour name is recorded as (0-255), the dot radius (m)."""
 
     path: Path
     colours: dict[str, tuple[int, int, int]]
     markers: tuple[MarkerSpec, ...]
+    dot_radius: float
 
     @property
     def labels(self) -> tuple[str, ...]:
@@ -208,6 +210,7 @@ def load_markerset(path: Path, known_joints: tuple[str, ...] | None = None) -> M
         path=path,
         colours={k: (v[0], v[1], v[2]) for k, v in model.colours.items()},
         markers=tuple(MarkerSpec(m.label, m.colour, m.joint, tuple(m.sets)) for m in model.markers),
+        dot_radius=model.dot_radius_mm / 1000.0,
     )
 
 

@@ -44,7 +44,7 @@ def test_ingest_round_trip_and_skip(tmp_path):
     from pxr import Usd, UsdGeom, UsdValidation
 
     session = _session(tmp_path / "s")
-    reports = build(session, tmp_path / "a")
+    reports = build(session, tmp_path / "a", stages=("ingest",))
     assert reports[0].status == "ran"
     layer = tmp_path / "a" / "scans" / "torso_01.usdc"
     points, faces, colours, meta = read_scan_layer(layer)
@@ -63,7 +63,7 @@ def test_ingest_round_trip_and_skip(tmp_path):
     assert [e.GetMessage() for e in errors if e.GetType() == UsdValidation.ValidationErrorType.Error] == []
 
     before = layer.read_bytes()
-    assert build(session, tmp_path / "a")[0].status == "skipped"
+    assert build(session, tmp_path / "a", stages=("ingest",))[0].status == "skipped"
     assert layer.read_bytes() == before
     stamp = read_layer_stamp(layer)
     assert stamp["stage"] == "ingest" and "torso_01.ply" in stamp["inputs"]
@@ -73,7 +73,7 @@ def test_units_are_converted(tmp_path):
     session = _session(tmp_path / "s", units="mm")
     for i, name in enumerate(("reference", "torso_01", "torso_02")):
         _scan_mesh(i, scale=1000.0).export(session / "scans" / f"{name}.ply")
-    build(session, tmp_path / "a")
+    build(session, tmp_path / "a", stages=("ingest",))
     points, *_ = read_scan_layer(tmp_path / "a" / "scans" / "torso_02.usdc")
     np.testing.assert_allclose(points, _scan_mesh(2).vertices, atol=1e-6)
 
@@ -138,4 +138,4 @@ def test_missing_listed_scan(tmp_path):
     session = _session(tmp_path / "s")
     (session / "scans" / "torso_02.ply").unlink()
     with pytest.raises(InputError, match=r"session.toml: key 'scans\[2\].file': file 'scans/torso_02.ply' not found"):
-        build(session, tmp_path / "a")
+        build(session, tmp_path / "a", stages=("ingest",))

@@ -97,7 +97,7 @@ def test_height_and_regions(subject):
     hand = region_vertices(subject, "l_hand")
     assert subject.rest_points[hand, 0].min() > 0.3  # the left hand is at +X
     assert seen.sum() > 0.95 * len(dom)
-    with pytest.raises(InputError, match="region.elbow"):
+    with pytest.raises(InputError, match=r"region\.elbow"):
         region_vertices(subject, "elbow")
 
 

@@ -24,6 +24,7 @@ import tomli_w
 
 from pipeline import __version__
 from pipeline.asset import write_text_atomically
+from pipeline.core.markerfind import boundary_vertices
 from pipeline.errors import InputError
 from pipeline.executor import Executor, SerialExecutor, failures
 from pipeline.formats.arrays import write_npz
@@ -52,11 +53,12 @@ class Preset:
 PRESETS = {
     "paper": Preset("paper", 0.005, 0.002, 0.005, 30),  # the Cyberware WB4 of §2.1
     # Coarser pitch so the whole demo runs in minutes; dots grow so each still spans several samples.
-    "quick": Preset("quick", 0.007, 0.003, 0.0065, 12),
+    "quick": Preset("quick", 0.006, 0.0025, 0.006, 12),
 }
 NOISE_SIGMA = 0.0005
 VISIBLE_FRACTION = 0.5
-"""A marker counts as visible when one view recorded at least this share of its dot's samples."""
+"""A marker counts as visible when one view recorded at least this share of its dot's samples,
+none of them on the edge of that view's range data (a dot cut by a hole is not wholly seen)."""
 
 
 def scanned_height_range(subject: Subject) -> tuple[float, float]:
@@ -102,10 +104,12 @@ def _scan_one(job: ScanJob) -> dict[str, Any]:
     # Visibility and the clicked position of each painted dot, from the samples within its radius.
     counts = np.zeros(len(markers), dtype=np.int64)
     clicked = np.full((len(markers), 3), np.nan)
+    edge = boundary_vertices(result.faces, len(result.points))
     for m in painted:
-        near = np.linalg.norm(result.points - markers[m], axis=1) <= job.config.dot_radius
-        if near.any():
-            counts[m] = np.bincount(result.view[near]).max()
+        near = np.flatnonzero(np.linalg.norm(result.points - markers[m], axis=1) <= job.config.dot_radius)
+        if len(near):
+            whole = [v for v in np.unique(result.view[near]) if not edge[near[result.view[near] == v]].any()]
+            counts[m] = max((int((result.view[near] == v).sum()) for v in whole), default=0)
             clicked[m] = result.points[near].mean(axis=0)
     visible = counts >= VISIBLE_FRACTION * _expected_dot_samples(job.config)
 
@@ -159,7 +163,7 @@ def synthesize(root: str | os.PathLike[str], preset: str = "quick", seed: int = 
         raise errors[0]
     summaries = [o.value for o in outcomes]
 
-    _write_markerset(out / "markerset.toml", placement)
+    _write_markerset(out / "markerset.toml", placement, spec.dot_radius)
     _write_reference_labels(out / "labels" / "reference.csv", placement, summaries[0])
     _write_session_toml(out / "session.toml", preset, seed, subject, spec, plan)
     _write_truth(out / "truth", preset, seed, subject, placement, plan, heldout, summaries[0]["joint_names"])
@@ -171,9 +175,10 @@ def synthesize(root: str | os.PathLike[str], preset: str = "quick", seed: int = 
     }
 
 
-def _write_markerset(path: Path, placement: MarkerPlacement) -> None:
+def _write_markerset(path: Path, placement: MarkerPlacement, dot_radius: float) -> None:
     doc = {
         "format": 1,
+        "dot_radius_mm": round(dot_radius * 1000, 3),
         "colours": {name: list(rgb) for name, rgb in MARKER_COLOURS.items()},
         "markers": [{"label": lab, "colour": col, "joint": joint, "sets": list(sets)}
                     for lab, col, joint, sets in zip(placement.labels, placement.colours, placement.joints,

@@ -1,0 +1,217 @@
+"""markers (paper §2.3): find the marker dots on every scan and label them automatically.
+
+The reference scan's dots are labelled from the hand labels a person clicked once
+(``labels/<reference>.csv``); every other scan is labelled by :mod:`pipeline.core.labelling`
+from those reference positions, without a person. A person can correct any scan by giving it a
+``labels`` file in ``session.toml``; those labels win. Each scan's markers go to
+``scans/<scan>.markers.usda`` (which sublayers the scan), as ``PosableMarker`` prims.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import __version__
+from pipeline.asset import Provenance, file_digest, layer_is_current, save_stage_atomically
+from pipeline.build import StageContext, StageReport
+from pipeline.core.labelling import ScanLabels, label_dots, label_unreferenced
+from pipeline.core.markerfind import Dots, find_dots
+from pipeline.errors import InputError
+from pipeline.executor import failures
+from pipeline.session import MarkerSet, ScanSpec, Session, read_labels
+from pipeline.templates import load_joint_graph
+
+NAME = "markers"
+HAND_LABEL_RADII = 2.0
+"""A hand label names the dot of its colour within this many dot radii of the click."""
+
+
+@dataclass(frozen=True)
+class MarkerModel:
+    """The marker set as arrays, plus the segment tree the labeller walks (picklable)."""
+
+    labels: tuple[str, ...]
+    joints: tuple[str, ...]
+    colour_names: tuple[str, ...]
+    palette: np.ndarray  # (K, 3) 0-255
+    colour: np.ndarray  # (M,) palette index
+    segment: np.ndarray  # (M,) segment index
+    segment_parent: np.ndarray  # (G,) nearest ancestor segment with markers, -1 at a root
+    sets: tuple[tuple[str, ...], ...]
+    dot_radius: float  # metres
+
+    @classmethod
+    def from_markerset(cls, markerset: MarkerSet) -> MarkerModel:
+        joints = load_joint_graph()
+        by_name = {j.name: j for j in joints}
+        used = [j.name for j in joints if any(m.joint == j.name for m in markerset.markers)]
+
+        def carrier(name: str) -> int:
+            parent = by_name[name].parent
+            while parent is not None and parent not in used:
+                parent = by_name[parent].parent
+            return used.index(parent) if parent is not None else -1
+
+        names = tuple(markerset.colours)
+        return cls(
+            labels=markerset.labels, joints=tuple(m.joint for m in markerset.markers), colour_names=names,
+            palette=np.array([markerset.colours[c] for c in names], dtype=np.float64),
+            colour=np.array([names.index(m.colour) for m in markerset.markers], dtype=np.int64),
+            segment=np.array([used.index(m.joint) for m in markerset.markers], dtype=np.int64),
+            segment_parent=np.array([carrier(n) for n in used], dtype=np.int64),
+            sets=tuple(m.sets for m in markerset.markers), dot_radius=markerset.dot_radius,
+        )
+
+    def painted(self, dataset: str) -> np.ndarray:
+        return np.array([dataset == "reference" or dataset in s for s in self.sets])
+
+
+@dataclass(frozen=True)
+class MarkersJob:
+    scan: ScanSpec
+    scan_layer: Path
+    model: MarkerModel
+    reference: np.ndarray | None  # (M, 3) metres, NaN where unseen; None for the reference scan itself
+
+
+@dataclass(frozen=True)
+class Found:
+    """One scan's dots and their automatic labels (before the cross-scan pass and hand labels)."""
+
+    scan: ScanSpec
+    dots: Dots
+    labels: ScanLabels | None  # None for the reference scan
+
+
+def _find(scan_layer: Path, model: MarkerModel) -> Dots:
+    from pipeline.usd.scans import read_scan_layer
+
+    points, faces, colours, _ = read_scan_layer(scan_layer)
+    return find_dots(points, faces, colours, model.palette, model.dot_radius)
+
+
+def hand_labelled(dots: Dots, hand: dict[str, np.ndarray], model: MarkerModel, where: Path) -> dict[int, int]:
+    """Match hand labels to dots: ``{dot index: marker index}``; a click with no dot of its colour near is an error."""
+    out: dict[int, int] = {}
+    for label, click in sorted(hand.items()):
+        m = model.labels.index(label)
+        distance = np.linalg.norm(dots.positions - click, axis=1) if len(dots) else np.zeros(0)
+        distance = np.where(dots.colour == model.colour[m], distance, np.inf)
+        if not len(distance) or distance.min() > HAND_LABEL_RADII * model.dot_radius:
+            nearest = distance.min() * 1000 if len(distance) else np.inf
+            raise InputError(where, f"label '{label}' ({model.colour_names[model.colour[m]]}) is not on a dot of "
+                                    f"that colour (nearest is {nearest:.1f} mm away)")
+        out[int(np.argmin(distance))] = m
+    return out
+
+
+def reference_positions(dots: Dots, hand: dict[str, np.ndarray], model: MarkerModel, where: Path) -> np.ndarray:
+    """``(M, 3)`` marker positions on the reference scan (metres), NaN for unlabelled markers."""
+    reference = np.full((len(model.labels), 3), np.nan)
+    for d, m in hand_labelled(dots, hand, model, where).items():
+        reference[m] = dots.positions[d]
+    return reference
+
+
+def _detect(job: MarkersJob) -> Found:
+    """Find the dots of one scan and label them from the reference (executor work item)."""
+    model = job.model
+    dots = _find(job.scan_layer, model)
+    if job.reference is None:
+        return Found(job.scan, dots, None)
+    rng = np.random.default_rng(zlib.crc32(job.scan.name.encode()))
+    painted = model.painted(job.scan.dataset)
+    result = label_dots(job.reference, model.colour, model.segment, model.segment_parent, painted,
+                        dots.positions, dots.colour, rng)
+    labels = ScanLabels(dots.positions, dots.colour, result.marker, result.doubtful, result.rotations,
+                        result.translations, result.inliers, painted)
+    return Found(job.scan, dots, labels)
+
+
+def _records(found: Found, marker: np.ndarray, doubtful: np.ndarray, confidence: np.ndarray, source: np.ndarray,
+             model: MarkerModel) -> list:
+    from pipeline.usd.markers import MarkerRecord
+
+    dots = found.dots
+    records = []
+    for d in range(len(dots)):
+        m = int(marker[d])
+        status = "unlabelled" if m < 0 else "doubtful" if doubtful[d] else "labelled"
+        records.append(MarkerRecord(
+            label=model.labels[m] if m >= 0 else "", colour=model.colour_names[dots.colour[d]],
+            rgb=tuple(float(c) for c in dots.rgb[d]), joint=model.joints[m] if m >= 0 else "",
+            position=tuple(float(c) for c in dots.positions[d]), confidence=round(float(confidence[d]), 4),
+            status=status, source=str(source[d]) if m >= 0 else "none", samples=int(dots.samples[d])))
+    return records
+
+
+def _hand_labels(session: Session, scan: ScanSpec) -> dict[str, np.ndarray]:
+    if scan.labels is None:
+        return {}
+    return {k: v * session.metres_per_unit for k, v in read_labels(scan.labels, session.markerset).items()}
+
+
+def run(context: StageContext) -> StageReport:
+    from pipeline.usd.markers import markers_stage
+
+    session, layout = context.session, context.layout
+    model = MarkerModel.from_markerset(session.markerset)
+    ref_spec = session.scan(session.reference_scan)
+    if ref_spec.labels is None:
+        raise InputError(session.root / "session.toml",
+                         f"the reference scan '{ref_spec.name}' needs hand labels (a 'labels' file)")
+    for scan in session.scans:
+        if not layout.scan_layer(scan.name).is_file():
+            raise InputError(layout.scan_layer(scan.name), "missing: run the ingest stage first")
+    # Labels of one scan depend on every scan (the cross-scan pass), so every layer's stamp covers all inputs.
+    inputs = {"markerset": file_digest(session.markerset.path)}
+    for scan in session.scans:
+        inputs[f"scans/{scan.name}"] = file_digest(layout.scan_layer(scan.name))
+        if scan.labels:
+            inputs[f"labels/{scan.name}"] = file_digest(scan.labels)
+    prov = Provenance(NAME, {"reference": ref_spec.name, "datasets": {s.name: s.dataset for s in session.scans}},
+                      inputs)
+    if all(layer_is_current(layout.markers_layer(s.name), prov) for s in session.scans):
+        return StageReport(NAME, "skipped", f"{len(session.scans)} scans up to date")
+
+    ref_dots = _find(layout.scan_layer(ref_spec.name), model)
+    reference = reference_positions(ref_dots, _hand_labels(session, ref_spec), model, ref_spec.labels)
+    jobs = [MarkersJob(s, layout.scan_layer(s.name), model, None if s.name == ref_spec.name else reference)
+            for s in session.scans]
+    outcomes = context.executor.map(_detect, jobs, label=f"markers on {len(jobs)} scans")
+    if errors := failures(outcomes):
+        more = f" ({len(errors) - 1} more scans failed)" if len(errors) > 1 else ""
+        raise InputError(errors[0].where, errors[0].what + more)
+    found: list[Found] = [o.value for o in outcomes]
+    labelled_scans = [f for f in found if f.labels is not None]
+    relabelled = label_unreferenced(reference, model.colour, model.segment, [f.labels for f in labelled_scans])
+    new_marker = {f.scan.name: m for f, m in zip(labelled_scans, relabelled, strict=True)}
+
+    rows = []
+    palette = {name: tuple(int(c) for c in rgb) for name, rgb in zip(model.colour_names, model.palette, strict=True)}
+    for f in found:
+        n = len(f.dots)
+        marker, doubtful = np.full(n, -1), np.zeros(n, dtype=bool)
+        confidence, source = f.dots.confidence.copy(), np.array(["auto"] * n, dtype=object)
+        if f.labels is not None:
+            marker, doubtful = new_marker[f.scan.name].copy(), f.labels.doubtful.copy()
+        hand = _hand_labels(session, f.scan)
+        if hand:  # a person's labels win: they replace whatever the labeller said
+            for d, m in hand_labelled(f.dots, hand, model, f.scan.labels).items():
+                marker[marker == m] = -1
+                marker[d], doubtful[d], confidence[d], source[d] = m, False, 1.0, "hand"
+        records = _records(f, marker, doubtful, confidence, source, model)
+        stage = markers_stage(f.scan.name, layout.scan_layer(f.scan.name).name, records, model.dot_radius, palette,
+                              {"stage": NAME, "version": __version__, "digest": prov.digest()})
+        save_stage_atomically(stage, layout.markers_layer(f.scan.name), prov)
+        status = [r.status for r in records]
+        rows.append({"scan": f.scan.name, "found": n, "labelled": status.count("labelled"),
+                     "doubtful": status.count("doubtful")})
+    labelled = sum(r["labelled"] for r in rows)
+    doubtful = sum(r["doubtful"] for r in rows)
+    return StageReport(NAME, "ran", f"{len(rows)} scans: {sum(r['found'] for r in rows)} dots, {labelled} labelled, "
+                                    f"{doubtful} doubtful", details={"scans": rows})
