@@ -14,7 +14,8 @@ segment moves nearly rigidly, so the labeller fits one rigid motion per segment,
    (``scipy.optimize.linear_sum_assignment``), Kabsch refit, repeated.
 4. Every label gets a confidence from its residual and from how close the nearest alternative is
    (another marker of the same colour, or another dot); an ambiguous one is *doubtful*, never
-   silently trusted. Segments fitted on fewer than three markers give doubtful labels only.
+   silently trusted. Segments whose motion fewer than four markers support give doubtful labels
+   only (three markers fit any rigid motion exactly, so they verify nothing).
 """
 
 from __future__ import annotations
@@ -35,6 +36,10 @@ DOUBT_RATIO = 0.5
 """A label is doubtful when its residual exceeds this share of the distance to the nearest alternative,
 or when that alternative (a same-coloured marker or dot) is within the gate."""
 MAX_TRIPLETS = 120
+MIN_SUPPORT = 4
+"""Markers a segment's motion must explain before its labels are trusted: three always fit a
+rigid motion exactly (any three dots with the right colours and distances do), so only a fourth
+verifies it."""
 
 
 @dataclass(frozen=True)
@@ -166,7 +171,7 @@ def label_dots(reference: NDArray[np.float64], marker_colour: NDArray[np.int64],
             r, t = kabsch(ref[rows], dots[cols])
         rotations[g], translations[g], inliers[g], fitted[g] = r, t, len(rows), len(rows) >= 3
         assigned[cols] = members[rows]
-        weak[cols] = len(rows) < 3
+        weak[cols] = len(rows) < MIN_SUPPORT
 
     confidence, doubtful = _confidence(reference, marker_colour, marker_segment, usable, rotations, translations,
                                        dots, dot_colour, assigned, gate)
@@ -243,6 +248,7 @@ def label_unreferenced(reference: NDArray[np.float64], marker_colour: NDArray[np
                 continue
             back = scan.rotations[g].T @ (scan.dots[d] - scan.translations[g])
             records.append((s, int(d), g, int(scan.dot_colour[d]), back))
+    n_seg = len(scans[0].inliers) if scans else 0
 
     out = [scan.marker.copy() for scan in scans]
     keys = sorted({(r[2], r[3]) for r in records})
@@ -255,12 +261,29 @@ def label_unreferenced(reference: NDArray[np.float64], marker_colour: NDArray[np
         candidates = np.flatnonzero(unknown & (marker_segment == g) & (marker_colour == c))
         if len(tracks) != 1 or len(candidates) != 1:
             continue
+        # A dot near a joint may agree across scans under two segments' motions (where the joint
+        # hardly moved): then which segment it rides on, and so which marker it is, is open.
+        if any(_consistent([group[i] for i in tracks[0]], scans, other, gate)
+               for other in range(n_seg) if other != g):
+            continue
         m = int(candidates[0])
         for i in tracks[0]:
             s, d = group[i][0], group[i][1]
             if scans[s].painted[m]:
                 out[s][d] = m
     return out
+
+
+def _consistent(track: list, scans: list[ScanLabels], segment: int, gate: float) -> bool:
+    """Do a track's dots also land together when carried back by ``segment``'s motions?"""
+    points = []
+    for s, d, *_ in track:
+        scan = scans[s]
+        if scan.inliers[segment] < 3:
+            return False
+        points.append(scan.rotations[segment].T @ (scan.dots[d] - scan.translations[segment]))
+    points = np.array(points)
+    return bool(np.linalg.norm(points - points.mean(axis=0), axis=1).max() < gate)
 
 
 def _components(n: int, pairs: NDArray[np.int64]) -> list[list[int]]:

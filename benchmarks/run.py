@@ -1,0 +1,57 @@
+"""``make bench``: every benchmark, in one process, written to ``benchmarks/results.json``.
+
+Each benchmark runs its own baseline in the same process (serial vs processes, OpenSubdiv, the
+paper's solver, ...) and reports the ratio, so the numbers mean something on a noisy machine.
+Keys listed in ARCHITECTURE §5 are stable.
+"""
+
+from __future__ import annotations
+
+import datetime
+import importlib
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+
+from pipeline import __version__
+
+RESULTS = Path(__file__).resolve().parent / "results.json"
+BENCHMARKS = ("bench_scans", "bench_subdivision", "bench_solve", "bench_posespace_weights")
+
+
+def machine() -> dict:
+    return {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count(),
+            "processor": platform.processor() or platform.machine()}
+
+
+def main(names: list[str]) -> int:
+    work = Path(tempfile.mkdtemp(prefix="posable-bench-"))
+    results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+    results.update({"date": datetime.date.today().isoformat(), "posable": __version__, "machine": machine()})
+    for name in names:
+        try:
+            module = importlib.import_module(f"benchmarks.{name}")
+        except ModuleNotFoundError:
+            print(f"{name}: not available yet")
+            continue
+        started = time.perf_counter()
+        try:
+            run = module.run
+            value = run(work) if run.__code__.co_argcount else run()
+        except Exception:  # one broken benchmark must not hide the others' figures
+            traceback.print_exc()
+            continue
+        print(f"{name}: {time.perf_counter() - started:.0f} s")
+        results.update(value if name == "bench_scans" else {name.removeprefix("bench_"): value})
+        RESULTS.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+    print(json.dumps(results, indent=2, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:] or list(BENCHMARKS)))
