@@ -1,0 +1,164 @@
+"""Displacements of a scan along the template's limit normals (Allen et al. 2002, §4.1-§4.3, Fig. 4).
+
+A displaced subdivision surface records, at each level-``L`` sample of the template's limit surface, the
+signed distance along the limit normal to the scanned surface. :func:`cast_displacements` finds it by casting
+two rays from each sample, along ``+n`` and ``-n``, and keeping the nearer valid hit: ``d > 0`` means the scan
+lies outside the template (in the direction of the normal), ``d < 0`` inside. A sample is a hole (NaN) when
+neither ray gives a valid hit. Only each ray's *first* hit is considered; a hit is invalid when
+
+* it lies farther than ``max_distance``: near creases and holes of the scan, rays pass through a gap and hit
+  an unrelated surface far away, and rays from a template that is too far from the scan cross each other
+  (Fig. 4(b)); the paper rejects large displacements as holes (§4.3),
+* the scan triangle faces away from the template (``scan normal . template normal <= min_facing_cosine``):
+  the ray came out of the body through the far side, or reached the inside of a surface through a hole.
+
+A first hit that is invalid is not looked past: what lies behind it is occluded from the sample.
+
+:func:`default_max_distance` gives the default threshold from the local size of the cage, so that one
+fraction suits a finger and a torso alike.
+
+Units: metres (those of the inputs). Pure numpy: no files, no USD.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from pipeline.core.raycast import RayCaster
+from pipeline.core.subdivision import Subdivision
+
+Array = NDArray[np.float64]
+
+DEFAULT_MAX_DISTANCE_FRACTION = 0.5
+""":func:`default_max_distance` in units of the mean control-face edge length. Rays from a limit surface start
+crossing at about its radius of curvature, which on a limb cage of 6-8 points per ring is one to 1.5 edge
+lengths; half an edge keeps well inside that and still covers a refitted template's typical 1-2 cm gap."""
+
+
+def cast_displacements(
+    origins: ArrayLike,
+    normals: ArrayLike,
+    scan_vertices: ArrayLike | None,
+    scan_triangles: ArrayLike | None,
+    max_distance: ArrayLike,
+    *,
+    min_facing_cosine: float = 0.0,
+    caster: RayCaster | None = None,
+) -> tuple[Array, NDArray[np.int64]]:
+    """Signed distances from template samples to the scan along their normals (§4.1, Fig. 4(a)).
+
+    Parameters
+    ----------
+    origins : (N, 3) float, metres; the samples on the template's limit surface.
+    normals : (N, 3) float; the limit normals there, normalised here. A sample whose normal is zero or not
+        finite (a degenerate limit surface) is a hole.
+    scan_vertices, scan_triangles : (V, 3) float metres and (T, 3) int, the scan mesh, wound so that its
+        normals point outwards as the template's do; ``None`` when ``caster`` is given.
+    max_distance : float or (N,) float > 0, metres; hits farther away are holes (:func:`default_max_distance`).
+    min_facing_cosine : float in [-1, 1); a hit is valid only where the scan triangle's unit normal dotted
+        with the template normal exceeds it (0: the scan must face the same half-space).
+    caster : a :class:`~pipeline.core.raycast.RayCaster` of the scan, to reuse its BVH across calls instead
+        of passing the mesh.
+
+    Returns
+    -------
+    d : (N,) float64, metres along the unit normal, positive outside the template; NaN for a hole.
+    triangle : (N,) int64, the scan triangle hit; -1 for a hole.
+    """
+    o = np.asarray(origins, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    if o.ndim != 2 or o.shape[1] != 3:
+        raise ValueError(f"origins: expected shape (N, 3), got {o.shape}")
+    if n.shape != o.shape:
+        raise ValueError(f"normals: expected the shape of origins {o.shape}, got {n.shape}")
+    if not np.isfinite(o).all():
+        raise ValueError("origins: must be finite")
+    limit = np.broadcast_to(np.asarray(max_distance, dtype=np.float64), (len(o),))
+    if not (limit > 0).all():
+        raise ValueError("max_distance: must be > 0 (and not NaN) for every sample")
+    if not -1.0 <= min_facing_cosine < 1.0:
+        raise ValueError(f"min_facing_cosine: expected a value in [-1, 1), got {min_facing_cosine!r}")
+    if caster is None:
+        if scan_vertices is None or scan_triangles is None:
+            raise ValueError("scan_vertices and scan_triangles are required when no caster is given")
+        caster = RayCaster(scan_vertices, scan_triangles)
+    elif scan_vertices is not None or scan_triangles is not None:
+        raise ValueError("give either the scan mesh (scan_vertices, scan_triangles) or a caster, not both")
+
+    length = np.linalg.norm(n, axis=1)
+    castable = np.isfinite(length) & (length > 0)
+    unit = np.zeros_like(n)
+    unit[castable] = n[castable] / length[castable, None]
+    rays = np.flatnonzero(castable)
+    d = np.full(len(o), np.nan)
+    triangle = np.full(len(o), -1, dtype=np.int64)
+    if not len(rays):
+        return d, triangle
+
+    best_t = np.full(len(rays), np.inf)
+    for sign in (1.0, -1.0):
+        # The samples are not on the scan, so no self-hit offset is needed: a scan passing through a sample
+        # gives t ~ 0 in both directions, which is the right answer.
+        t, tri = caster.first_hits(o[rays], sign * unit[rays], t_max=limit[rays])
+        hit = tri >= 0
+        facing = np.full(len(rays), -np.inf)
+        facing[hit] = np.einsum("ij,ij->i", caster.face_normals[tri[hit]], unit[rays[hit]])
+        # float64 re-intersection may move t a hair past t_max or below 0 (RayCaster's docstring).
+        t = np.abs(t)
+        valid = hit & (t <= limit[rays]) & (facing > min_facing_cosine)
+        # Ties (the scan through the sample) keep the +n hit, which comes first.
+        better = valid & (t < best_t)
+        best_t[better] = t[better]
+        d[rays[better]] = sign * t[better]
+        triangle[rays[better]] = tri[better]
+    return d, triangle
+
+
+def default_max_distance(
+    subdivision: Subdivision,
+    cage_points: ArrayLike,
+    level: int,
+    fraction: float = DEFAULT_MAX_DISTANCE_FRACTION,
+) -> Array:
+    """Per-sample maximum displacement: ``fraction`` times the local control-face edge length (§4.3).
+
+    Each control face's size is the mean length of its edges (in ``cage_points``, e.g. the posed cage). A
+    level-``L`` sample takes the mean size over the control faces that its level-``L`` faces descend from, so
+    the threshold is continuous across face borders (a border sample averages its two faces).
+
+    Parameters
+    ----------
+    subdivision : the cage's :class:`~pipeline.core.subdivision.Subdivision`.
+    cage_points : (P, 3) float, metres.
+    level : the sample level ``L`` (as for ``subdivision.limit``).
+    fraction : float > 0 (:data:`DEFAULT_MAX_DISTANCE_FRACTION`).
+
+    Returns
+    -------
+    (N_L,) float64 metres, for :func:`cast_displacements`.
+    """
+    if not fraction > 0:
+        raise ValueError(f"fraction: expected a value > 0, got {fraction!r}")
+    p = np.asarray(cage_points, dtype=np.float64)
+    if p.shape != (subdivision.n_points, 3):
+        raise ValueError(f"cage_points: expected shape ({subdivision.n_points}, 3), got {p.shape}")
+    counts = subdivision.face_vertex_counts
+    indices = subdivision.face_vertex_indices
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    owner = np.repeat(np.arange(len(counts)), counts)
+    following = indices.copy()
+    following[:-1] = indices[1:]
+    following[offsets[1:] - 1] = indices[offsets[:-1]]  # each face's last corner closes on its first
+    edge = np.linalg.norm(p[following] - p[indices], axis=1)
+    size = np.bincount(owner, weights=edge) / counts
+
+    faces = subdivision.faces(level)
+    # Level-L faces come in parent-face order: one per quad at level 0, n * 4^(L-1) per n-gon below it.
+    children = np.ones_like(counts) if level == 0 else counts * 4 ** (level - 1)
+    parent = np.repeat(np.arange(len(counts)), children)
+    n_samples = subdivision.vertex_count(level)
+    corner_size = np.repeat(size[parent], faces.shape[1])
+    total = np.bincount(faces.ravel(), weights=corner_size, minlength=n_samples)
+    uses = np.bincount(faces.ravel(), minlength=n_samples)
+    return fraction * total / uses
