@@ -101,6 +101,33 @@ def cmd_markers(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_solve(args: argparse.Namespace) -> int:
+    from pipeline.asset import asset_lock, open_asset
+    from pipeline.build import StageContext
+    from pipeline.executor import make_executor
+    from pipeline.session import load_session
+    from pipeline.stages import solve
+    from pipeline.usd.skeleton import read_skeleton
+
+    layout, session_dir = open_asset(args.asset)
+    session = load_session(session_dir)
+    with asset_lock(layout, wait=args.wait):
+        report = solve.run(StageContext(layout, session, make_executor(1)),
+                           solve.SolveConfig(method=args.method, robust=args.robust))
+    console.print(f"solve {report.status}: {report.summary}")
+    rig = read_skeleton(layout.skeleton_layer)["report"]
+    table = Table(title=f"solve ({rig.get('method')}, robust {rig.get('robust')})")
+    for column in ("scan", "residual RMS (mm)"):
+        table.add_column(column)
+    for scan, value in rig.get("residual_scan_mm", {}).items():
+        table.add_row(scan, f"{value:.2f}")
+    console.print(table)
+    console.print(f"overall RMS {rig.get('rms_mm', float('nan')):.2f} mm, {rig.get('iterations')} iterations, "
+                  f"{rig.get('seconds', 0):.1f} s; outliers: {', '.join(rig.get('outliers', [])) or 'none'}; "
+                  f"unused markers: {', '.join(rig.get('unused_markers', [])) or 'none'}")
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import json
 
@@ -114,19 +141,32 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     result = evaluate(layout, session, truth)
     if args.json:
         write_text_atomically(args.json, json.dumps(result, indent=2, sort_keys=True) + "\n")
-    m = result["markers"]
+    console.print(metrics_table(result))
+    return 0
+
+
+def metrics_table(result: dict) -> Table:
+    """The headline figures of ``posable evaluate`` as a table."""
     table = Table(title="evaluation against the virtual session's truth")
     table.add_column("figure")
     table.add_column("value", justify="right")
-    for name, value in (("markers recall", f"{m['recall']:.4f}"), ("markers precision", f"{m['precision']:.4f}"),
-                        ("marker position error mean / p95 (mm)",
-                         f"{m['position_error_mm']['mean']:.2f} / {m['position_error_mm']['p95']:.2f}"),
-                        ("label accuracy", f"{m['label_accuracy']:.4f}"),
-                        ("labelled / doubtful / unlabelled dots",
-                         f"{m['labelled']} / {m['doubtful']} / {m['unlabelled']}")):
+    rows = []
+    if m := result.get("markers"):
+        rows += [("markers recall", f"{m['recall']:.4f}"), ("markers precision", f"{m['precision']:.4f}"),
+                 ("marker position error mean / p95 (mm)",
+                  f"{m['position_error_mm']['mean']:.2f} / {m['position_error_mm']['p95']:.2f}"),
+                 ("label accuracy", f"{m['label_accuracy']:.4f}"),
+                 ("labelled / doubtful / unlabelled dots", f"{m['labelled']} / {m['doubtful']} / {m['unlabelled']}")]
+    if s := result.get("solve"):
+        rows += [("solve residual RMS (mm)", f"{s['residual_rms_mm']:.2f}"),
+                 ("bone length error mean / max (mm)",
+                  f"{s['bone_length_error_mm']['mean']:.2f} / {s['bone_length_error_mm']['max']:.2f}"),
+                 ("bone length error max (%)", f"{s['bone_length_error_pct']['max']:.2f}"),
+                 ("held-out IK marker RMS (mm)", f"{s['heldout_ik_rms_mm']:.2f}"),
+                 ("solve seconds", f"{s['seconds']:.1f} ({s['method']})")]
+    for name, value in rows:
         table.add_row(name, value)
-    console.print(table)
-    return 0
+    return table
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -182,6 +222,14 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("asset", metavar="ASSET", help="an asset folder made by 'posable build'")
         p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")
         workers(p)
+
+    p = add("solve", cmd_solve, "Solve the skeleton, per-scan poses and local marker positions (paper section 3).")
+    p.add_argument("asset", metavar="ASSET")
+    p.add_argument("--method", choices=("lm", "lbfgsb"), default="lm",
+                   help="lm: sparse Levenberg-Marquardt (default); lbfgsb: the paper's L-BFGS-B")
+    p.add_argument("--robust", choices=("soft_l1", "huber", "cauchy", "arctan"), default=None,
+                   help="a robust loss against mislabelled markers (default: plain least squares)")
+    p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")
 
     p = add("evaluate", cmd_evaluate, "Measure an asset against a virtual session's ground truth.")
     p.add_argument("asset", metavar="ASSET")

@@ -97,12 +97,73 @@ def markers_section(layout: AssetLayout, session: Session, truth_dir: Path) -> d
     }
 
 
-SECTIONS = {"markers": markers_section}
+BONES = {
+    # name: (solved joint, solved joint, true joint, true joint); true joints are MakeHuman bone heads.
+    "upper_arm": ("l_shoulder", "l_elbow", "upperarm01.L", "lowerarm01.L"),
+    "forearm": ("l_elbow", "l_wrist", "lowerarm01.L", "wrist.L"),
+    "shoulder_width": ("l_shoulder", "r_shoulder", "upperarm01.L", "upperarm01.R"),
+}
+"""The joint correspondence for bone lengths (docs/metrics.md)."""
+
+
+def solve_section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str, Any]:
+    """The kinematic solve against the true joint centres and held-out marker frames.
+
+    ``residual_rms_mm``: the solve's marker residual; ``bone_length_error_mm`` {``mean``, ``max``}
+    and ``bone_length_error_pct`` {``max``} over :data:`BONES` in the reference pose;
+    ``bones`` per bone (solved, true, error, mm); ``heldout_ik_rms_mm``: RMS distance between the
+    true markers of each held-out pose and the markers of the pose IK finds for them (fixed
+    kinematics); ``seconds``, ``method``.
+    """
+    from pipeline.core.kinematics import Kinematics
+    from pipeline.core.posesolve import LocalMarkers, solve_pose
+    from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
+    from pipeline.usd.skeleton import read_skeleton
+
+    if not layout.skeleton_layer.is_file():
+        raise InputError(layout.skeleton_layer, "missing: run the solve stage first")
+    rig = read_skeleton(layout.skeleton_layer)
+    index = _truth_index(truth_dir)
+    names = [p.rsplit("/", 1)[-1] for p in rig["joint_paths"]]
+    solved = {n: rig["bind"][j][:3, 3] for j, n in enumerate(names)}
+    truth = read_npz(truth_dir / "scans" / f"{session.reference_scan}.npz")
+    true_joint = dict(zip(index["joint_names"], truth["joint_centres"], strict=True))
+    bones = {}
+    for bone, (a, b, ta, tb) in BONES.items():
+        mine = float(np.linalg.norm(solved[a] - solved[b]))
+        real = float(np.linalg.norm(true_joint[ta] - true_joint[tb]))
+        bones[bone] = {"solved_mm": mine * 1000, "true_mm": real * 1000, "error_mm": abs(mine - real) * 1000,
+                       "error_pct": abs(mine - real) / real * 100}
+    errors = [b["error_mm"] for b in bones.values()]
+
+    spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(rig["marker_labels"], rig["marker_joints"], strict=True)))
+    kinematics = Kinematics(rig["bone_translations"], rig["axes"])
+    local = LocalMarkers(tuple(rig["marker_labels"]), tuple(rig["marker_joints"]), rig["local_markers"])
+    column = [index["marker_labels"].index(label) for label in local.labels]
+    frames = np.array([read_npz(truth_dir / "heldout" / f"{name}.npz")["markers"][column]
+                       for name in sorted(index["heldout"])])
+    fit = solve_pose(spec, kinematics, local, frames)
+    report = rig["report"]
+    return {
+        "residual_rms_mm": float(report.get("rms_mm", np.nan)),
+        "bone_length_error_mm": {"mean": float(np.mean(errors)), "max": float(np.max(errors))},
+        "bone_length_error_pct": {"max": float(max(b["error_pct"] for b in bones.values()))},
+        "bones": bones,
+        "heldout_ik_rms_mm": float(np.sqrt(np.mean(fit.residual**2)) * 1000),
+        "heldout_poses": len(frames),
+        "seconds": float(report.get("seconds", np.nan)),
+        "method": str(report.get("method", "")),
+    }
+
+
+SECTIONS = {"markers": markers_section, "solve": solve_section}
 
 
 def evaluate(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str, Any]:
     """Every section whose stage has run; sections of stages not yet run are left out."""
     out: dict[str, Any] = {"session": session.name, "truth": str(truth_dir)}
+    needs = {"markers": layout.markers_layer(session.reference_scan), "solve": layout.skeleton_layer}
     for name, section in SECTIONS.items():
-        out[name] = section(layout, session, truth_dir)
+        if needs[name].is_file():
+            out[name] = section(layout, session, truth_dir)
     return out

@@ -223,16 +223,17 @@ NEIGHBOUR = 0.10
 
 
 def label_unreferenced(reference: NDArray[np.float64], marker_colour: NDArray[np.int64],
-                       marker_segment: NDArray[np.int64], scans: list[ScanLabels],
-                       gate: float = GATE) -> list[NDArray[np.int64]]:
+                       marker_segment: NDArray[np.int64], segment_parent: NDArray[np.int64],
+                       scans: list[ScanLabels], gate: float = GATE) -> list[NDArray[np.int64]]:
     """Label dots of markers the reference scan did not see, from their agreement across scans.
 
     An unlabelled dot is carried back into the reference pose by the rigid motion of the segment
     its nearest labelled neighbour rides on. Dots of one colour that land within ``gate`` of each
     other there, from at least two scans, are one marker's track. A track is labelled only when
     the marker set leaves no choice: exactly one track of that colour on that segment, and exactly
-    one marker of that colour on that segment that the reference did not see. Returns the new
-    ``marker`` array of every scan (others are unchanged).
+    one marker of that colour on that segment that the reference did not see, and the track does
+    not land together under a neighbouring segment's motions as well (a dot near a joint that
+    never bent could ride on either side). Returns the new ``marker`` array of every scan.
     """
     unknown = ~np.isfinite(reference).all(axis=1)
     records = []  # (scan, dot, segment, colour, position in the reference pose)
@@ -248,7 +249,8 @@ def label_unreferenced(reference: NDArray[np.float64], marker_colour: NDArray[np
                 continue
             back = scan.rotations[g].T @ (scan.dots[d] - scan.translations[g])
             records.append((s, int(d), g, int(scan.dot_colour[d]), back))
-    n_seg = len(scans[0].inliers) if scans else 0
+    neighbours = {g: [int(p) for p in (segment_parent[g],) if p >= 0]
+                  + [int(c) for c in np.flatnonzero(segment_parent == g)] for g in range(len(segment_parent))}
 
     out = [scan.marker.copy() for scan in scans]
     keys = sorted({(r[2], r[3]) for r in records})
@@ -263,8 +265,7 @@ def label_unreferenced(reference: NDArray[np.float64], marker_colour: NDArray[np
             continue
         # A dot near a joint may agree across scans under two segments' motions (where the joint
         # hardly moved): then which segment it rides on, and so which marker it is, is open.
-        if any(_consistent([group[i] for i in tracks[0]], scans, other, gate)
-               for other in range(n_seg) if other != g):
+        if any(_possibly_consistent([group[i] for i in tracks[0]], scans, other, gate) for other in neighbours[g]):
             continue
         m = int(candidates[0])
         for i in tracks[0]:
@@ -274,13 +275,17 @@ def label_unreferenced(reference: NDArray[np.float64], marker_colour: NDArray[np
     return out
 
 
-def _consistent(track: list, scans: list[ScanLabels], segment: int, gate: float) -> bool:
-    """Do a track's dots also land together when carried back by ``segment``'s motions?"""
+def _possibly_consistent(track: list, scans: list[ScanLabels], segment: int, gate: float) -> bool:
+    """Could a track's dots also land together when carried back by ``segment``'s motions?
+
+    True when they do, and when ``segment`` was not fitted in some of the track's scans (then it
+    cannot be ruled out).
+    """
     points = []
     for s, d, *_ in track:
         scan = scans[s]
-        if scan.inliers[segment] < 3:
-            return False
+        if scan.inliers[segment] < MIN_SUPPORT:
+            return True
         points.append(scan.rotations[segment].T @ (scan.dots[d] - scan.translations[segment]))
     points = np.array(points)
     return bool(np.linalg.norm(points - points.mean(axis=0), axis=1).max() < gate)

@@ -188,7 +188,8 @@ def run(context: StageContext) -> StageReport:
         raise InputError(errors[0].where, errors[0].what + more)
     found: list[Found] = [o.value for o in outcomes]
     labelled_scans = [f for f in found if f.labels is not None]
-    relabelled = label_unreferenced(reference, model.colour, model.segment, [f.labels for f in labelled_scans])
+    relabelled = label_unreferenced(reference, model.colour, model.segment, model.segment_parent,
+                                    [f.labels for f in labelled_scans])
     new_marker = {f.scan.name: m for f, m in zip(labelled_scans, relabelled, strict=True)}
 
     rows = []

@@ -1,0 +1,113 @@
+"""solve (paper §3, eq. 3, Table 2): kinematics, per-scan poses and local marker positions.
+
+Reads every scan's labelled markers (``scans/<scan>.markers.usda``, status ``labelled`` only:
+doubtful dots never steer the skeleton), solves eq. 3 over all scans at once with the
+skeleton template's joints, mirroring and locks, and writes ``rig/skeleton.usda``: a UsdSkel
+Skeleton whose rest and bind transforms are the solved kinematics in the reference pose, one
+SkelAnimation per scan, the local marker positions and the solve report.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.asset import Provenance, file_digest, layer_is_current, save_stage_atomically
+from pipeline.build import StageContext, StageReport
+from pipeline.errors import InputError
+from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
+from pipeline.templates import joint_path, load_joint_graph
+
+NAME = "solve"
+
+
+@dataclass(frozen=True)
+class SolveConfig:
+    """The solve stage's options (``posable solve --method --robust``)."""
+
+    method: str = "lm"
+    robust: str | None = None
+
+    def as_dict(self) -> dict:
+        return {"method": self.method, "robust": self.robust}
+
+
+def observations(context: StageContext):
+    """The session's labelled markers as a :class:`~pipeline.core.posesolve.MarkerObservations`.
+
+    Markers labelled in no scan are left out (returned separately): nothing can be solved for them.
+    """
+    from pipeline.core.posesolve import MarkerObservations
+    from pipeline.usd.markers import read_markers
+
+    session, layout = context.session, context.layout
+    labels = session.markerset.labels
+    positions = np.full((len(session.scans), len(labels), 3), np.nan)
+    index = {label: m for m, label in enumerate(labels)}
+    for s, scan in enumerate(session.scans):
+        path = layout.markers_layer(scan.name)
+        if not path.is_file():
+            raise InputError(path, "missing: run the markers stage first")
+        for record in read_markers(path):
+            if record.status == "labelled":
+                positions[s, index[record.label]] = record.position
+    seen = np.isfinite(positions).all(axis=2).any(axis=0)
+    keep = np.flatnonzero(seen)
+    unused = tuple(labels[m] for m in np.flatnonzero(~seen))
+    reference = [s.name for s in session.scans].index(session.reference_scan)
+    obs = MarkerObservations(
+        scans=tuple(s.name for s in session.scans), datasets=tuple(s.dataset for s in session.scans),
+        labels=tuple(labels[m] for m in keep), joints=tuple(session.markerset.markers[m].joint for m in keep),
+        positions=positions[:, keep], reference=reference)
+    return obs, unused
+
+
+def _provenance(context: StageContext, config: SolveConfig) -> Provenance:
+    inputs = {"skeleton.toml": file_digest(SKELETON_TEMPLATE), "markerset": file_digest(context.session.markerset.path)}
+    for scan in context.session.scans:
+        inputs[f"markers/{scan.name}"] = file_digest(context.layout.markers_layer(scan.name))
+    return Provenance(NAME, config.as_dict(), inputs)
+
+
+def run(context: StageContext, config: SolveConfig | None = None) -> StageReport:
+    from pipeline.core.posesolve import solve
+    from pipeline.usd.skeleton import skeleton_stage
+
+    config = config or SolveConfig()
+    layout = context.layout
+    for scan in context.session.scans:
+        if not layout.markers_layer(scan.name).is_file():
+            raise InputError(layout.markers_layer(scan.name), "missing: run the markers stage first")
+    prov = _provenance(context, config)
+    if layer_is_current(layout.skeleton_layer, prov):
+        return StageReport(NAME, "skipped", "rig/skeleton.usda up to date")
+
+    obs, unused = observations(context)
+    spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(obs.labels, obs.joints, strict=True)))
+    result = solve(spec, obs, method=config.method, robust=config.robust, underdetermined="lock")
+
+    graph = load_joint_graph(SKELETON_TEMPLATE)
+    names = [j.name for j in graph]
+    if tuple(names) != tuple(result.joints):
+        raise InputError(SKELETON_TEMPLATE, "the solver's joint order differs from the template's")
+    parents = [names.index(j.parent) if j.parent else -1 for j in graph]
+    report = {
+        "method": result.method, "robust": result.robust or "none", "rms_mm": float(result.rms * 1000),
+        "iterations": int(result.iterations), "seconds": float(result.seconds), "converged": bool(result.converged),
+        "residual_scan_mm": {s: float(r * 1000) for s, r in zip(result.scans, result.residual_scan, strict=True)},
+        "residual_marker_mm": {m: float(r * 1000) for m, r in zip(obs.labels, result.residual_marker, strict=True)
+                               if np.isfinite(r)},
+        "outliers": [f"{o.scan}:{o.label}:{o.distance * 1000:.1f}mm" for o in result.outliers],
+        "underdetermined": [f"{s}:{j}" for s, j in result.underdetermined],
+        "unused_markers": list(unused),
+    }
+    stage = skeleton_stage(
+        [joint_path(graph, n) for n in names], parents, result.scans, obs.reference, result.frames,
+        result.kinematics.bone_translations, result.kinematics.axes, result.poses.base_translation,
+        result.poses.rotations, result.poses.angles, result.local_markers.labels, result.local_markers.joints,
+        result.local_markers.positions, report)
+    save_stage_atomically(stage, layout.skeleton_layer, prov)
+    return StageReport(NAME, "ran", f"{len(result.scans)} scans, {len(obs.labels)} markers: residual RMS "
+                                    f"{result.rms * 1000:.2f} mm, {result.iterations} iterations, "
+                                    f"{result.seconds:.1f} s ({result.method})", details=report)
