@@ -228,3 +228,17 @@ def test_cli_markers_table_and_evaluate_json(built, tmp_path):
 
     metrics = json.loads(out.read_text())["markers"]
     assert set(metrics) >= {"recall", "precision", "position_error_mm", "label_accuracy", "doubtful"}
+
+
+def test_labels_naming_unknown_marker_exit_2(built, tmp_path):
+    import shutil
+
+    session = tmp_path / "session"
+    shutil.copytree(built / "session", session)
+    (session / "labels" / "reference.csv").write_text("label,x,y,z\nNOSUCH01,0.1,0.2,0.3\n")
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(session), str(tmp_path / "asset")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "reference.csv:2" in lines[0] and "NOSUCH01" in lines[0]
+    assert not list((tmp_path / "asset" / "scans").glob("*.markers.usda"))
