@@ -41,8 +41,12 @@ def main(names: list[str]) -> int:
             continue
         started = time.perf_counter()
         try:
-            run = module.run
-            value = run(work) if run.__code__.co_argcount else run()
+            if name == "bench_solve":  # on the paper session bench_scans made; L-BFGS-B cut off at 10 min
+                value = module.run(work / "paper", fd_seconds=120.0, lbfgsb_seconds=600.0)
+            elif name == "bench_scans":
+                value = module.run(work)
+            else:
+                value = module.run()
         except Exception:  # one broken benchmark must not hide the others' figures
             traceback.print_exc()
             continue

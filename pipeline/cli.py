@@ -101,6 +101,19 @@ def cmd_markers(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_template(args: argparse.Namespace) -> int:
+    from pipeline.stages.template import summary_rows
+
+    layout, _ = _run_one_stage(args, "template")
+    table = Table(title="template: the skeleton-driven Catmull-Clark cage")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for name, value in summary_rows(layout):
+        table.add_row(name, value)
+    console.print(table)
+    return 0
+
+
 def cmd_solve(args: argparse.Namespace) -> int:
     from pipeline.asset import asset_lock, open_asset
     from pipeline.build import StageContext
@@ -217,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, handler, text in (
         ("ingest", cmd_ingest, "Run the ingest stage: the session's scans into USD (asset/scans/*.usdc)."),
         ("markers", cmd_markers, "Run the markers stage (find and label marker dots) and print a table per scan."),
+        ("template", cmd_template, "Run the template stage: the skeleton-driven Catmull-Clark cage (section 4.1)."),
     ):
         p = add(name, handler, text)
         p.add_argument("asset", metavar="ASSET", help="an asset folder made by 'posable build'")

@@ -41,6 +41,17 @@ def _local(frames: np.ndarray, parents: Sequence[int]) -> np.ndarray:
     return out
 
 
+def _typed(value: Any) -> Any:
+    """``value`` with lists of strings as ``Vt.StringArray``: customData cannot hold an empty untyped list."""
+    from pxr import Vt
+
+    if isinstance(value, dict):
+        return {k: _typed(v) for k, v in value.items()}
+    if isinstance(value, list | tuple) and all(isinstance(v, str) for v in value):
+        return Vt.StringArray(list(value))
+    return value
+
+
 def skeleton_stage(joint_paths: Sequence[str], parents: Sequence[int], scans: Sequence[str], reference: int,
                    frames: np.ndarray, bone_translations: np.ndarray, axes: np.ndarray,
                    base_translation: np.ndarray, rotations: np.ndarray, angles: np.ndarray,
@@ -71,7 +82,7 @@ def skeleton_stage(joint_paths: Sequence[str], parents: Sequence[int], scans: Se
         Vt.TokenArray(list(marker_joints)))
     prim.CreateAttribute("posable:markers:positions", Sdf.ValueTypeNames.Point3dArray, custom=True).Set(
         Vt.Vec3dArray.FromNumpy(np.ascontiguousarray(local_markers, dtype=np.float64)))
-    prim.SetCustomDataByKey("posable:solve", report)
+    prim.SetCustomDataByKey("posable:solve", _typed(report))
 
     UsdSkel.BindingAPI.Apply(prim)
     anims = stage.DefinePrim("/Rig/Animations", "Scope")

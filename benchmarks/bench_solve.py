@@ -1,0 +1,96 @@
+"""Benchmark of eq. 3's solve (§3.3): block-sparse Levenberg-Marquardt against the paper's L-BFGS-B.
+
+``run(session_dir)`` solves a virtual session's true visible marker positions (``truth/``; markers
+never seen are left out) three ways, in one process on the same machine: ``lm`` (the default),
+``lbfgsb`` (L-BFGS-B with the analytic gradient, the paper's method) and ``lbfgsb-fd`` (L-BFGS-B
+with finite-difference gradients, cut off after ``fd_seconds``). Keys ``solve.lm.seconds``,
+``solve.lbfgsb.seconds`` and ``solve.speedup_vs_lbfgsb`` are the project's stable ones
+(ARCHITECTURE §5); ``solve.lbfgsb.cost_ratio`` is L-BFGS-B's final cost over LM's (>= 1: LM got
+at least as low).
+
+    python -m benchmarks.bench_solve SESSION [--fd-seconds 120] [--lbfgsb-seconds S] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.core.posesolve import MarkerObservations, SolveResult, solve
+from pipeline.skeleton import load_skeleton
+
+
+def truth_observations(session_dir: str | os.PathLike[str]) -> MarkerObservations:
+    """The true positions of the markers visible in each scan of a virtual session (NaN elsewhere),
+    reference scan first; markers never visible are dropped (the solve rejects them)."""
+    root = Path(session_dir)
+    truth = json.loads((root / "truth" / "truth.json").read_text())
+    with open(root / "markerset.toml", "rb") as handle:
+        joint_of = {m["label"]: m["joint"] for m in tomllib.load(handle)["markers"]}
+    scans = ["reference", *(s for s in truth["scans"] if s != "reference")]
+    positions = []
+    for scan in scans:
+        with np.load(root / "truth" / "scans" / f"{scan}.npz") as data:
+            positions.append(np.where(data["marker_visible"][:, None], data["markers"], np.nan))
+    stacked = np.array(positions)
+    keep = np.isfinite(stacked[..., 0]).any(axis=0)
+    labels = tuple(label for label, k in zip(truth["marker_labels"], keep, strict=True) if k)
+    return MarkerObservations(tuple(scans), tuple(truth["scans"][s]["dataset"] for s in scans), labels,
+                              tuple(joint_of[label] for label in labels), stacked[:, keep], 0)
+
+
+def _figures(prefix: str, result: SolveResult) -> dict[str, Any]:
+    return {f"{prefix}.seconds": round(result.seconds, 3), f"{prefix}.rms_mm": round(result.rms * 1000, 4),
+            f"{prefix}.cost": result.cost, f"{prefix}.iterations": result.iterations,
+            f"{prefix}.converged": result.converged}
+
+
+def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
+        lbfgsb_seconds: float | None = None) -> dict[str, Any]:
+    """Time the three minimisers on one session; returns the figures (seconds, residuals, ratios).
+
+    ``lbfgsb_seconds`` cuts L-BFGS-B off (None: run to convergence, about 6 minutes on the quick
+    session on 2 cores); a cut-off run reports ``converged`` false, and its speedup is a lower bound.
+    """
+    obs = truth_observations(session_dir)
+    spec = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
+    # Scans where the hand is nearly hidden are solved anyway, as the solve stage does.
+    lm = solve(spec, obs, method="lm", underdetermined="allow")
+    lbfgsb = solve(spec, obs, method="lbfgsb", underdetermined="allow", max_seconds=lbfgsb_seconds)
+    fd = solve(spec, obs, method="lbfgsb-fd", underdetermined="allow", max_seconds=fd_seconds)
+    out: dict[str, Any] = {
+        "solve.session": str(Path(session_dir).resolve()), "solve.scans": len(obs.scans),
+        "solve.markers": len(obs.labels), "solve.observations": int(np.isfinite(obs.positions[..., 0]).sum()),
+        "solve.machine": f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPUs".strip(),
+    }
+    out |= _figures("solve.lm", lm) | _figures("solve.lbfgsb", lbfgsb) | _figures("solve.lbfgsb_fd", fd)
+    out["solve.speedup_vs_lbfgsb"] = round(lbfgsb.seconds / lm.seconds, 2)
+    out["solve.lbfgsb.cost_ratio"] = lbfgsb.cost / lm.cost
+    out["solve.speedup_vs_lbfgsb_fd"] = round(fd.seconds / lm.seconds, 2)  # a lower bound when fd was cut off
+    out["solve.lbfgsb_fd.cost_ratio"] = fd.cost / lm.cost
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("session")
+    parser.add_argument("--fd-seconds", type=float, default=120.0)
+    parser.add_argument("--lbfgsb-seconds", type=float, default=None)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    figures = run(args.session, args.fd_seconds, args.lbfgsb_seconds)
+    text = json.dumps(figures, indent=1)
+    if args.json:
+        args.json.write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,841 @@
+"""Kinematics and poses from marker positions: eq. 3 of §3.3 over all scans at once, and IK for new frames.
+
+Pure numpy/scipy. :func:`solve` minimises
+
+    sum_i sum_j  rho(|o_ij - c(m_j; q_i, k)|^2)        (eq. 3; rho the identity unless ``robust``)
+
+over the per-scan poses ``q``, the global kinematics ``k`` and the local marker positions ``m``
+(layout: :mod:`pipeline.core.kinematics`), skipping markers not seen in a scan. As in §3.3:
+
+1. the reference scan's rotations are locked at zero (it is the frame of reference the other
+   poses are measured from); its base rotation is locked at the identity, so the skeleton's axes
+   are the scanner's (Y up, the subject facing +Z in the reference scan), and only its base
+   translation is solved; rotations named by the skeleton's locks for each scan's data set are
+   locked at zero too;
+2. initial local marker positions come from the reference scan with a rough base transform (the
+   default skeleton placed at the centroid of its markers); initial poses of the other scans
+   from a joint-by-joint rigid fit to those markers (a closed form, so no local minimum is met
+   from a far start);
+3. the problem is solved with ``m`` locked, then again with ``m`` free (the paper's first
+   convergence trick); markers not seen in the reference scan join in the second solve, placed
+   where the first solve's poses put them;
+4. DOFs are scaled (the second trick): metres by 1 m and radians by pi, so all range over about
+   [-1, 1], then by the number of transforms each moves (per-scan DOFs) or that number times the
+   number of scans (global DOFs).
+
+Two minimisers of the same objective: ``"lm"`` (default), Levenberg-Marquardt whose normal
+equations exploit the block structure (each scan's rows touch only its own pose: the per-scan
+blocks are eliminated with a Schur complement, leaving a dense system in ``k`` and ``m`` only);
+``"lbfgsb"``, the paper's L-BFGS-B with the analytic gradient; ``"lbfgsb-fd"``, L-BFGS-B with
+finite-difference gradients (a baseline for benchmarks only). Rotation vectors are re-centred on
+their charts after every LM step and between the two solves.
+
+Single-axis joints may slide along their own axes without moving any marker (a gauge of eq. 3):
+one extra residual per such joint (:func:`pipeline.core.kinematics.gauge_residuals`) picks the
+point of the axis nearest to what it hangs from (the parent's origin, or the parent's axis line);
+it vanishes at every minimum.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy.optimize
+from numpy.typing import NDArray
+
+from pipeline.core import kinematics as kin
+from pipeline.core.kinematics import KinematicModel, Kinematics, Params, Poses
+from pipeline.errors import InputError
+
+if TYPE_CHECKING:
+    from pipeline.skeleton import SkeletonSpec
+
+Array = NDArray[np.float64]
+METHODS = ("lm", "lbfgsb", "lbfgsb-fd")
+ROBUST_LOSSES = ("soft_l1", "huber", "cauchy", "arctan")
+UNDERDETERMINED = ("error", "lock", "allow")
+METRE_RANGE = 1.0
+"""Metres per unit of a scaled translation DOF: a body fits in [-1, 1] m around its base."""
+RADIAN_RANGE = np.pi
+"""Radians per unit of a scaled angle or rotation-vector DOF."""
+
+
+@dataclass(frozen=True)
+class MarkerObservations:
+    """Observed marker positions of ``S`` scans and ``M`` markers, the input of :func:`solve`.
+
+    ``scans (S)`` names, ``datasets (S)`` each scan's data set (a key of the skeleton's
+    ``[locks]``), ``labels (M)`` marker labels, ``joints (M)`` the joint each marker rides on,
+    ``positions (S, M, 3)`` float64 metres, NaN where a marker was not seen, ``reference`` the
+    index of the reference scan.
+    """
+
+    scans: tuple[str, ...]
+    datasets: tuple[str, ...]
+    labels: tuple[str, ...]
+    joints: tuple[str, ...]
+    positions: Array
+    reference: int
+
+
+@dataclass(frozen=True)
+class LocalMarkers:
+    """Each marker's position in its joint's frame: ``labels (M)``, ``joints (M)``, ``positions (M, 3)`` metres."""
+
+    labels: tuple[str, ...]
+    joints: tuple[str, ...]
+    positions: Array
+
+
+@dataclass(frozen=True)
+class Outlier:
+    """A marker in a scan whose residual distance (metres) exceeds the outlier threshold."""
+
+    scan: str
+    label: str
+    distance: float
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """Everything eq. 3's solve determines, and how well it fits.
+
+    ``joints (J)`` and ``scans (S)`` give the order of the arrays. ``kinematics``: bone
+    translations ``(J, 3)`` and axes ``(J, 3)``; ``poses``: base translations ``(S, 3)``, joint
+    rotations ``(S, J, 4)`` (canonical quaternions) and axis angles ``(S, J)`` radians;
+    ``local_markers``: ``(M, 3)`` metres in joint frames; ``frames (S, J, 4, 4)``: each joint's
+    world frame in each scan. ``residuals (S, M)``: distance (metres) from each observed marker to
+    its model position, NaN where not seen; ``residual_scan (S,)`` and ``residual_marker (M,)``:
+    their RMS over the seen markers; ``rms``: over everything. ``outliers``: marker/scan pairs
+    beyond the threshold, largest first; ``underdetermined``: (scan, joint) pairs with too few
+    markers seen (locked at zero with ``underdetermined="lock"``, solved with ``"allow"``).
+    ``iterations``: both solves together;
+    ``seconds``: wall time; ``cost``: the objective's final value (half eq. 3's sum, robust loss
+    applied, plus the gauge and bone-prior terms);
+    ``converged``: both solves met their tolerances (not their iteration or time limits).
+    """
+
+    method: str
+    robust: str | None
+    joints: tuple[str, ...]
+    scans: tuple[str, ...]
+    kinematics: Kinematics
+    poses: Poses
+    local_markers: LocalMarkers
+    frames: Array
+    residuals: Array
+    residual_scan: Array
+    residual_marker: Array
+    rms: float
+    outliers: tuple[Outlier, ...]
+    underdetermined: tuple[tuple[str, str], ...]
+    iterations: int
+    seconds: float
+    cost: float
+    converged: bool
+
+
+@dataclass(frozen=True)
+class PoseFit:
+    """:func:`solve_pose`'s answer for ``F`` frames: ``poses`` (length ``F``), ``residual (F,)`` RMS
+    metres over the seen markers, ``locked`` (frame, joint) pairs held at their initial value because
+    no marker on or below the joint was seen, ``iterations``."""
+
+    poses: Poses
+    residual: Array
+    locked: tuple[tuple[int, str], ...]
+    iterations: int
+
+
+# ----------------------------------------------------------------------------------------------
+# The problem and its objective.
+
+@dataclass(frozen=True)
+class _Problem:
+    """One least-squares problem: which terms count and which DOFs move (all arrays fixed)."""
+
+    model: KinematicModel
+    marker_joint: NDArray[np.int64]  # (M,)
+    observed: Array  # (S, M, 3), 0 where not seen
+    active: NDArray[np.bool_]  # (S, M) terms of the objective
+    pose_free: NDArray[np.bool_]  # (S, P)
+    marker_free: NDArray[np.bool_]  # (M,)
+    solve_globals: bool
+    pose_scale: Array  # (P,) metres or radians per scaled unit
+    global_scale: Array  # (K,)
+    local_scale: float
+    robust: str | None
+    robust_scale: float
+    prior_centre: Array  # (K,) the template's global parameters
+    prior_weight: Array  # (K,) per metre of bone translation; 0 for axes
+    scan_groups: tuple[NDArray[np.int64], ...]  # scans that see the same markers (a data set's)
+
+
+def _loss(name: str | None, z: Array) -> tuple[Array, Array]:
+    """``rho(z)`` and ``rho'(z)`` of scipy's robust losses (``z`` the squared distance over the scale squared)."""
+    if name is None:
+        return z, np.ones_like(z)
+    if name == "soft_l1":
+        s = np.sqrt(1.0 + z)
+        return 2.0 * (s - 1.0), 1.0 / s
+    if name == "huber":
+        big = z > 1.0
+        root = np.sqrt(np.where(big, z, 1.0))
+        return np.where(big, 2.0 * root - 1.0, z), np.where(big, 1.0 / root, 1.0)
+    if name == "cauchy":
+        return np.log1p(z), 1.0 / (1.0 + z)
+    return np.arctan(z), 1.0 / (1.0 + z * z)  # arctan
+
+
+@dataclass(frozen=True)
+class _Terms:
+    """The objective at one point: value, weighted residuals and (optionally) the Jacobian."""
+
+    cost: float
+    residual: Array  # (S, M, 3) model minus observed, 0 for inactive terms
+    weight: Array  # (S, M) rho'(z), 0 for inactive terms
+    jacobian: kin.MarkerJacobian | None
+    side: Array  # (G,) residuals besides the markers: the gauge, then the bone prior
+    side_jacobian: Array  # (G, K)
+
+
+def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
+    if jacobian:
+        jac = kin.marker_jacobian(problem.model, params, problem.marker_joint)
+        positions = jac.positions
+    else:
+        jac = None
+        positions = kin.marker_positions(problem.model, params, problem.marker_joint)
+    residual = np.where(problem.active[..., None], positions - problem.observed, 0.0)
+    f2 = problem.robust_scale ** 2 if problem.robust else 1.0
+    rho, weight = _loss(problem.robust, np.sum(residual * residual, axis=-1) / f2)
+    weight = np.where(problem.active, weight, 0.0)
+    if problem.solve_globals:
+        gauge, gauge_jac = kin.gauge_residuals(problem.model, params.glob)
+        side = np.concatenate([gauge, problem.prior_weight * (params.glob - problem.prior_centre)])
+        side_jac = np.vstack([gauge_jac, np.diag(problem.prior_weight)])
+    else:
+        side, side_jac = np.zeros(0), np.zeros((0, problem.model.global_size))
+    cost = 0.5 * f2 * float(np.sum(np.where(problem.active, rho, 0.0))) + 0.5 * float(side @ side)
+    return _Terms(cost, residual, weight, jac, side, side_jac)
+
+
+def _moved(problem: _Problem, params: Params, d_pose: Array, d_glob: Array, d_local: Array) -> Params:
+    """``params`` plus a step given in scaled units (locked DOFs do not move)."""
+    pose = params.pose + np.where(problem.pose_free, d_pose * problem.pose_scale, 0.0)
+    glob = params.glob + (d_glob * problem.global_scale if problem.solve_globals else 0.0)
+    local = params.local + np.where(problem.marker_free[:, None], d_local * problem.local_scale, 0.0)
+    return Params(pose, glob, local, params.chart)
+
+
+def _recentred(model: KinematicModel, params: Params) -> Params:
+    """The same point with every rotation vector folded into its chart (vectors back to zero)."""
+    chart = params.chart.copy()
+    pose = params.pose.copy()
+    for j in np.flatnonzero(model.rot_size == 3):
+        o = model.rot_offset[j]
+        chart[:, j] = chart[:, j] @ kin.so3_exp(pose[:, o:o + 3])
+        pose[:, o:o + 3] = 0.0
+    return Params(pose, params.glob, params.local, chart)
+
+
+def _gradient(problem: _Problem, terms: _Terms) -> tuple[Array, Array, Array]:
+    """Gradient of the cost in scaled units: per-scan ``(S, P)``, global ``(K,)``, local ``(M, 3)``."""
+    jac = terms.jacobian
+    assert jac is not None
+    wr = terms.residual * terms.weight[..., None]
+    g_pose = np.einsum("smip,smi->sp", jac.d_pose, wr) * problem.pose_scale
+    g_pose = np.where(problem.pose_free, g_pose, 0.0)
+    if problem.solve_globals:
+        g_glob = (np.einsum("smik,smi->k", jac.d_global, wr) + terms.side_jacobian.T @ terms.side) \
+            * problem.global_scale
+    else:
+        g_glob = np.zeros(problem.model.global_size)
+    g_local = np.einsum("smij,smi->mj", jac.d_local, wr) * problem.local_scale
+    g_local = np.where(problem.marker_free[:, None], g_local, 0.0)
+    return g_pose, g_glob, g_local
+
+
+# ----------------------------------------------------------------------------------------------
+# Levenberg-Marquardt on the block-sparse normal equations.
+
+@dataclass(frozen=True)
+class _Normal:
+    """Gauss-Newton normal equations in scaled units, split into per-scan and shared blocks.
+
+    ``u (S, P, P)`` and ``g_pose (S, P)``: each scan's own block (locked DOFs: identity row, zero
+    gradient); ``w (S, P, G)``: scan-to-shared coupling; ``v (G, G)`` and ``g_shared (G,)``: the
+    shared unknowns, global kinematics first, then the free markers' local positions. ``groups``:
+    (scans, shared columns their rows touch) per group of scans: a data set sees only its own
+    markers, so the Schur complement is summed group by group over those columns only.
+    """
+
+    u: Array
+    g_pose: Array
+    w: Array
+    v: Array
+    g_shared: Array
+    groups: tuple[tuple[NDArray[np.int64], NDArray[np.int64]], ...]
+
+
+def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
+    jac = terms.jacobian
+    assert jac is not None
+    s_count, m_count = terms.weight.shape
+    root = np.sqrt(terms.weight)[..., None, None]
+    jq = jac.d_pose * problem.pose_scale * root  # (S, M, 3, P)
+    jq = np.where(problem.pose_free[:, None, None, :], jq, 0.0)
+    rw = terms.residual * np.sqrt(terms.weight)[..., None]
+    p = problem.model.pose_size
+    jq2 = jq.reshape(s_count, 3 * m_count, p)
+    r2 = rw.reshape(s_count, 3 * m_count)
+    u = np.swapaxes(jq2, 1, 2) @ jq2
+    g_pose = (np.swapaxes(jq2, 1, 2) @ r2[..., None])[..., 0]
+    # Locked DOFs have zero columns in jq: an identity row keeps their step at zero.
+    u[:, np.arange(p), np.arange(p)] += ~problem.pose_free
+
+    blocks_w, grads = [], []
+    k_count = problem.model.global_size if problem.solve_globals else 0
+    free_m = np.flatnonzero(problem.marker_free)
+    if k_count:
+        jk = jac.d_global * problem.global_scale * root
+        jk2 = jk.reshape(s_count, 3 * m_count, k_count)
+        blocks_w.append(np.swapaxes(jq2, 1, 2) @ jk2)
+        gj = terms.side_jacobian * problem.global_scale
+        jk_flat = jk2.reshape(-1, k_count)
+        grads.append(jk_flat.T @ r2.ravel() + gj.T @ terms.side)
+    if free_m.size:
+        jm = (jac.d_local * problem.local_scale * root)[:, free_m]  # (S, F, 3, 3)
+        blocks_w.append(np.einsum("smip,smij->spmj", jq[:, free_m], jm, optimize=True)
+                        .reshape(s_count, p, 3 * free_m.size))
+        grads.append(np.einsum("smij,smi->mj", jm, rw[:, free_m]).ravel())
+    g_count = k_count + 3 * free_m.size
+    v = np.zeros((g_count, g_count))
+    if k_count:
+        v[:k_count, :k_count] = jk_flat.T @ jk_flat + gj.T @ gj
+    if free_m.size:
+        mm = np.einsum("smij,smil->mjl", jm, jm)
+        for i in range(free_m.size):
+            a = k_count + 3 * i
+            v[a:a + 3, a:a + 3] = mm[i]
+        if k_count:
+            km = np.einsum("smik,smij->kmj", jk[:, free_m], jm, optimize=True).reshape(k_count, 3 * free_m.size)
+            v[:k_count, k_count:] = km
+            v[k_count:, :k_count] = km.T
+    w = np.concatenate(blocks_w, axis=2) if blocks_w else np.zeros((s_count, p, 0))
+    g_shared = np.concatenate(grads) if grads else np.zeros(0)
+    groups = tuple((scans, np.flatnonzero(np.any(w[scans] != 0.0, axis=(0, 1)))) for scans in problem.scan_groups)
+    return _Normal(u, g_pose, w, v, g_shared, groups)
+
+
+def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float] | None:
+    """Solve ``(H + lam D) d = -g`` by eliminating the per-scan blocks; ``D`` is Marquardt's diag(H).
+
+    Returns the per-scan step ``(S, P)``, the shared step ``(G,)`` and the predicted decrease
+    of the cost; None when the system is numerically singular (the caller raises ``lam``).
+    """
+    p = normal.u.shape[1]
+    diag_u = np.maximum(normal.u[:, np.arange(p), np.arange(p)], 1e-12)
+    ud = normal.u.copy()
+    ud[:, np.arange(p), np.arange(p)] += lam * diag_u
+    diag_v = np.maximum(np.diag(normal.v), 1e-12) if normal.v.size else np.zeros(0)
+    vd = normal.v + np.diag(lam * diag_v)
+    g_count = normal.v.shape[0]
+    # H + lam D is positive definite for lam > 0. The blocks are inverted outright (21 x 21 at most)
+    # and the reduced system solved by LU: OpenBLAS's threaded Cholesky is 10-20x slower than its LU
+    # at these sizes on shared cores (measured: 46 vs 2 ms for 435 x 435).
+    try:
+        u_inv = np.linalg.inv(ud)
+        a_g = (u_inv @ normal.g_pose[..., None])[..., 0]
+        if g_count:
+            reduced = vd.copy()
+            for scans, cols in normal.groups:
+                w_g = normal.w[scans][:, :, cols]
+                a_w = u_inv[scans] @ w_g
+                reduced[np.ix_(cols, cols)] -= w_g.reshape(-1, cols.size).T @ a_w.reshape(-1, cols.size)
+            rhs = -(normal.g_shared - normal.w.reshape(-1, g_count).T @ a_g.ravel())
+            d_shared = np.linalg.solve(reduced, rhs)
+        else:
+            d_shared = np.zeros(0)
+    except np.linalg.LinAlgError:
+        return None
+    if not (np.all(np.isfinite(d_shared)) and np.all(np.isfinite(a_g))):
+        return None
+    d_pose = -a_g - (u_inv @ (normal.w @ d_shared)[..., None])[..., 0]
+    g_dot = float(np.sum(normal.g_pose * d_pose) + normal.g_shared @ d_shared)
+    damping = float(np.sum(diag_u * d_pose * d_pose) + diag_v @ (d_shared * d_shared))
+    return d_pose, d_shared, 0.5 * (lam * damping - g_dot)
+
+
+def _split_shared(problem: _Problem, d_shared: Array) -> tuple[Array, Array]:
+    k_count = problem.model.global_size if problem.solve_globals else 0
+    d_local = np.zeros((len(problem.marker_joint), 3))
+    d_local[problem.marker_free] = d_shared[k_count:].reshape(-1, 3)
+    return (d_shared[:k_count] if k_count else np.zeros(problem.model.global_size)), d_local
+
+
+def _levenberg_marquardt(problem: _Problem, params: Params, max_iterations: int, deadline: float,
+                         ftol: float = 1e-10, xtol: float = 1e-12) -> tuple[Params, int, bool]:
+    """Minimise the problem's cost from ``params``; returns (params, iterations, converged).
+
+    Stops when an accepted step lowers the cost by less than ``ftol`` times its value, or moves no
+    scaled DOF by more than ``xtol``, or the cost is zero to rounding (converged); or at
+    ``max_iterations`` or ``deadline`` (``time.perf_counter()`` seconds; not converged).
+    """
+    model = problem.model
+    terms = _terms(problem, params, jacobian=True)
+    lam, nu = 1e-3, 2.0
+    for iteration in range(1, max_iterations + 1):
+        normal = _normal_equations(problem, terms)
+        while True:
+            step = _damped_step(normal, lam)
+            if step is None:
+                lam, nu = lam * nu, nu * 2.0
+                continue
+            d_pose, d_shared, predicted = step
+            if predicted <= 1e-300 or terms.cost <= 1e-30:
+                return params, iteration, True
+            d_glob, d_local = _split_shared(problem, d_shared)
+            trial = _moved(problem, params, d_pose, d_glob, d_local)
+            trial_cost = _terms(problem, trial, jacobian=False).cost
+            gain = (terms.cost - trial_cost) / predicted
+            if gain > 0.0:
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
+                nu = 2.0
+                break
+            lam, nu = lam * nu, nu * 2.0
+            if lam > 1e20:  # no descent left at rounding level
+                return params, iteration, True
+        decrease = terms.cost - trial_cost
+        params = _recentred(model, trial)
+        terms = _terms(problem, params, jacobian=True)
+        biggest = max(np.abs(d_pose).max(initial=0.0), np.abs(d_shared).max(initial=0.0))
+        if decrease <= ftol * terms.cost or biggest <= xtol:
+            return params, iteration, True
+        if time.perf_counter() > deadline:
+            return params, iteration, False
+    return params, max_iterations, False
+
+
+# ----------------------------------------------------------------------------------------------
+# L-BFGS-B (the paper's minimiser).
+
+def _lbfgsb(problem: _Problem, params: Params, max_iterations: int, deadline: float,
+            numeric: bool) -> tuple[Params, int, bool]:
+    """Minimise with scipy's L-BFGS-B over the free DOFs in scaled units; the analytic gradient unless
+    ``numeric``. The objective is divided by its starting value so L-BFGS-B's tolerances, which
+    are relative to max(|f|, 1), mean the same for any data."""
+    free_pose = problem.pose_free
+    free_local = np.broadcast_to(problem.marker_free[:, None], params.local.shape)
+    k_count = problem.model.global_size if problem.solve_globals else 0
+    sizes = (int(free_pose.sum()), k_count, int(free_local.sum()))
+
+    def unpack(y: Array) -> Params:
+        d_pose = np.zeros_like(params.pose)
+        d_pose[free_pose] = y[:sizes[0]]
+        d_glob = np.zeros(problem.model.global_size)
+        d_glob[:k_count] = y[sizes[0]:sizes[0] + k_count]
+        d_local = np.zeros_like(params.local)
+        d_local[free_local] = y[sizes[0] + k_count:]
+        return _moved(problem, params, d_pose, d_glob, d_local)
+
+    scale = max(_terms(problem, params, jacobian=False).cost, 1e-300)
+
+    def value_and_gradient(y: Array) -> tuple[float, Array]:
+        terms = _terms(problem, unpack(y), jacobian=True)
+        g_pose, g_glob, g_local = _gradient(problem, terms)
+        grad = np.concatenate([g_pose[free_pose], g_glob[:k_count], g_local[free_local]])
+        return terms.cost / scale, grad / scale
+
+    def value(y: Array) -> float:
+        return _terms(problem, unpack(y), jacobian=False).cost / scale
+
+    def stop_at_deadline(intermediate_result: scipy.optimize.OptimizeResult) -> None:
+        if time.perf_counter() > deadline:
+            raise StopIteration
+
+    y0 = np.zeros(sum(sizes))
+    options = {"maxiter": max_iterations, "maxfun": 50 * max_iterations, "ftol": 1e-15, "gtol": 1e-12,
+               "maxcor": 30}
+    if numeric:
+        out = scipy.optimize.minimize(value, y0, jac="2-point", method="L-BFGS-B", options=options,
+                                      callback=stop_at_deadline)
+    else:
+        out = scipy.optimize.minimize(value_and_gradient, y0, jac=True, method="L-BFGS-B", options=options,
+                                      callback=stop_at_deadline)
+    converged = bool(out.success) or "ABNORMAL" in str(out.message)  # line search stuck at rounding level
+    return _recentred(problem.model, unpack(out.x)), int(out.nit), converged
+
+
+def _minimise(method: str, problem: _Problem, params: Params, max_iterations: int, deadline: float,
+              ftol: float) -> tuple[Params, int, bool]:
+    if method == "lm":
+        return _levenberg_marquardt(problem, params, max_iterations, deadline, ftol=ftol)
+    return _lbfgsb(problem, params, max_iterations, deadline, numeric=method == "lbfgsb-fd")
+
+
+# ----------------------------------------------------------------------------------------------
+# Initial guesses: closed-form rigid fits, joint by joint.
+
+def _kabsch(v: Array, u: Array) -> Array:
+    """The rotation ``R (3, 3)`` minimising ``sum |R v_i - u_i|^2`` for ``v, u (N, 3)`` (about the origin)."""
+    left, _, right_t = np.linalg.svd(v.T @ u)
+    d = np.sign(np.linalg.det(right_t.T @ left.T)) or 1.0
+    return right_t.T @ np.diag([1.0, 1.0, d]) @ left.T
+
+
+def _group_roots(model: KinematicModel, free_joint: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """For each joint, the nearest joint at or above it whose rotation is free (the root counts)."""
+    roots = np.zeros(model.joint_count, dtype=np.int64)
+    for j in range(model.joint_count):
+        roots[j] = j if j == 0 or free_joint[j] else roots[model.parents[j]]
+    return roots
+
+
+def _initial_pose(model: KinematicModel, glob: Array, local: Array, marker_joint: NDArray[np.int64],
+                  observed: Array, seen: NDArray[np.bool_], pose_free: NDArray[np.bool_],
+                  pose: Array, chart: Array) -> tuple[Array, Array]:
+    """A pose for one scan by rigid fits from the base down, each joint to the markers it carries.
+
+    ``observed (M, 3)`` with ``seen (M,)``; ``pose_free (P,)``; ``pose (P,)`` and ``chart (J, 3, 3)``
+    the values to start from (kept for locked DOFs). Each free joint's rotation is fitted to the
+    markers of its rigid group (the joints it carries through locked ones), or to every marker below
+    it when the group has too few: Kabsch for the base and ball joints, the closed-form best angle
+    for axis joints. Returns the new ``pose (P,)`` (rotation vectors zero) and ``chart (J, 3, 3)``.
+    """
+    pose, chart = pose.copy(), chart.copy()
+    free_joint = np.array([model.rot_size[j] > 0 and bool(pose_free[model.rot_offset[j]])
+                           for j in range(model.joint_count)])
+    roots = _group_roots(model, free_joint)
+    axes = kin.joint_axes(model, glob)[0]
+
+    def frames_now() -> tuple[Array, Array, Array]:
+        p = Params(pose[None], glob, local, chart[None])
+        rot, origin = kin.joint_frames(model, p)
+        return rot[0], origin[0], origin[0, marker_joint] + np.einsum("mij,mj->mi", rot[0, marker_joint], local)
+
+    for j in range(model.joint_count):
+        if not free_joint[j] and j != 0:
+            continue
+        rot, origin, where = frames_now()
+        mine = seen & (roots[marker_joint] == j)
+        need = 1 if model.rot_size[j] == 1 else 3
+        if mine.sum() < need:
+            mine = seen & model.below[j, marker_joint]
+        if not mine.any():
+            continue
+        o = model.rot_offset[j]
+        if j == 0:
+            if free_joint[0] and mine.sum() >= 3:
+                # Kabsch with translation: the base's rotation and origin together.
+                centre_model, centre_obs = where[mine].mean(axis=0), observed[mine].mean(axis=0)
+                delta = _kabsch(where[mine] - centre_model, observed[mine] - centre_obs)
+                chart[0] = delta @ rot[0]
+                pose[o:o + 3] = 0.0
+                pose[kin.BASE_TRANSLATION] = centre_obs + delta @ (pose[kin.BASE_TRANSLATION] - centre_model)
+            else:
+                pose[kin.BASE_TRANSLATION] += (observed[mine] - where[mine]).mean(axis=0)
+            continue
+        parent_rot = rot[model.parents[j]]
+        v = (where[mine] - origin[j]) @ rot[j]  # markers in the joint's frame: R_j^T (c - p_j)
+        u = (observed[mine] - origin[j]) @ parent_rot  # observations in the parent's frame
+        if model.rot_size[j] == 3:
+            # v is in the frame after the current rotation L_j; fit the whole rotation afresh.
+            current = parent_rot.T @ rot[j]
+            chart[j] = _kabsch(v, u) if mine.sum() >= 2 else current
+            pose[o:o + 3] = 0.0
+        else:
+            # The angle maximising sum u . R(a, theta) v, in closed form.
+            a = axes[j]
+            num = np.sum(np.cross(v, u) @ a)
+            den = np.sum(np.einsum("ij,ij->i", v, u) - (v @ a) * (u @ a))
+            if abs(num) + abs(den) > 0.0:
+                pose[o] = np.arctan2(num, den)
+    return pose, chart
+
+
+# ----------------------------------------------------------------------------------------------
+# solve: eq. 3 over all scans.
+
+def _validated(spec: SkeletonSpec, obs: MarkerObservations) -> tuple[Array, NDArray[np.bool_]]:
+    positions = np.asarray(obs.positions, dtype=np.float64)
+    s_count, m_count = len(obs.scans), len(obs.labels)
+    if positions.shape != (s_count, m_count, 3):
+        raise InputError("observations.positions", f"expected shape ({s_count}, {m_count}, 3) for {s_count} scans "
+                                                   f"and {m_count} markers, got {positions.shape}")
+    if len(obs.datasets) != s_count or len(obs.joints) != m_count:
+        raise InputError("observations", "need one data set per scan and one joint per marker")
+    if s_count == 0 or m_count == 0:
+        raise InputError("observations", "no scans or no markers")
+    if not (isinstance(obs.reference, int | np.integer) and 0 <= obs.reference < s_count):
+        raise InputError("observations.reference", f"no reference scan: index {obs.reference!r} is not one of the "
+                                                   f"{s_count} scans (§3.3 needs a scan whose rotations are zero)")
+    for labels, what in ((obs.scans, "scan"), (obs.labels, "marker")):
+        if len(set(labels)) != len(labels):
+            dup = next(x for x in labels if labels.count(x) > 1)
+            raise InputError(f"{what} '{dup}'", f"the {what} is listed twice")
+    names = spec.names
+    for label, joint in zip(obs.labels, obs.joints, strict=True):
+        if joint not in names:
+            raise InputError(f"marker '{label}'", f"rides on unknown joint '{joint}' (joints: {', '.join(names)})")
+    for scan, dataset in zip(obs.scans, obs.datasets, strict=True):
+        if dataset not in spec.datasets:
+            raise InputError(f"scan '{scan}'", f"data set '{dataset}' has no [locks] entry in {spec.source} "
+                                               f"(declared: {', '.join(spec.datasets)})")
+    seen = np.all(np.isfinite(positions), axis=-1)
+    partly = np.any(np.isfinite(positions), axis=-1) & ~seen
+    if partly.any():
+        s, m = np.argwhere(partly)[0]
+        raise InputError(f"scan '{obs.scans[s]}', marker '{obs.labels[m]}'", "position is partly NaN")
+    if never := [obs.labels[m] for m in np.flatnonzero(~seen.any(axis=0))]:
+        raise InputError(f"marker '{never[0]}'", f"is never seen in any scan ({len(never)} such markers: "
+                                                 f"{', '.join(never[:8])})")
+    return np.where(seen[..., None], positions, 0.0), seen
+
+
+def _pose_locks(model: KinematicModel, spec: SkeletonSpec, obs: MarkerObservations) -> NDArray[np.bool_]:
+    """Free pose DOFs ``(S, P)``: data-set locks, and the reference scan's rotations (base included)."""
+    free = np.ones((len(obs.scans), model.pose_size), dtype=bool)
+    for s, dataset in enumerate(obs.datasets):
+        locked = spec.locked(dataset)
+        for j in np.flatnonzero(model.rot_size > 0):
+            if model.names[j] in locked or s == obs.reference:
+                o = model.rot_offset[j]
+                free[s, o:o + model.rot_size[j]] = False
+    return free
+
+
+def _scaling(model: KinematicModel, s_count: int) -> tuple[Array, Array, float]:
+    """§3.3's DOF scaling: range, then the transforms moved (times the scans, for globals)."""
+    moved = model.below.sum(axis=1).astype(np.float64)  # transforms at and below each joint
+    pose_scale = np.empty(model.pose_size)
+    for i, j in enumerate(model.pose_joint):
+        unit = METRE_RANGE if i < 3 else RADIAN_RANGE
+        pose_scale[i] = unit / moved[j]
+    global_scale = np.empty(model.global_size)
+    for i, (group, label) in enumerate(zip(model.global_joints, model.global_labels, strict=True)):
+        unit = METRE_RANGE if ".translation." in label else RADIAN_RANGE
+        global_scale[i] = unit / (sum(moved[j] for j in group) * s_count)
+    return pose_scale, global_scale, METRE_RANGE / s_count
+
+
+def _underdetermined(model: KinematicModel, obs: MarkerObservations, seen: NDArray[np.bool_],
+                     free: NDArray[np.bool_], marker_joint: NDArray[np.int64],
+                     min_markers: int) -> dict[int, list[int]]:
+    """joint -> scans where it is free but fewer than ``min_markers`` markers on or below it are seen."""
+    out: dict[int, list[int]] = {}
+    counts = seen.astype(np.int64) @ model.below[:, marker_joint].T.astype(np.int64)  # (S, J)
+    for j in range(model.joint_count):
+        if model.rot_size[j] == 0:
+            continue
+        o = model.rot_offset[j]
+        scans = [s for s in range(len(obs.scans))
+                 if counts[s, j] < min_markers and (free[s, o] or j == 0)]
+        if scans:
+            out[j] = scans
+    return out
+
+
+def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "lm", robust: str | None = None,
+          *, robust_scale: float = 0.005, outlier_threshold: float = 0.02, min_markers: int = 3,
+          underdetermined: str = "error", bone_prior: float = 1.0, max_iterations: int | None = None,
+          max_seconds: float | None = None) -> SolveResult:
+    """Solve eq. 3 for kinematics, poses and local marker positions over all scans (§3.3).
+
+    ``method``: ``"lm"`` (block-sparse Levenberg-Marquardt), ``"lbfgsb"`` (L-BFGS-B, analytic
+    gradient, the paper's) or ``"lbfgsb-fd"`` (finite-difference gradient, for benchmarks).
+    ``robust``: None (least squares) or one of scipy's losses ``"soft_l1"``, ``"huber"``,
+    ``"cauchy"``, ``"arctan"`` applied to each marker's distance with ``robust_scale`` metres
+    (distances well below it count as squares). ``outlier_threshold`` (metres): marker/scan pairs
+    whose final distance exceeds it are reported. ``min_markers``: a joint whose rotation is free
+    in a scan needs that many seen markers on it or below it; ``underdetermined="error"`` raises an
+    InputError naming the joint and the scans; ``"lock"`` locks it at zero in those scans (§3.3's
+    remedy, right when the subject held that joint neutral); ``"allow"`` solves it anyway (the
+    damping keeps what the markers cannot see near its initial rigid fit). Both list the pairs in
+    ``SolveResult.underdetermined``. ``bone_prior`` (metres of residual per metre): adds
+    ``bone_prior * (t - t_template)`` for every solved bone translation component, a weak pull
+    toward the template that only decides where the markers cannot (0 is eq. 3 exactly). With
+    skin markers some joint centres sit in flat valleys of eq. 3: on the virtual paper session the
+    clavicle's centre drifts 0.4 m for 0.6 % of the cost without it. ``max_iterations`` per
+    solve (default 200 for LM, 20000 for L-BFGS-B) and ``max_seconds`` (both solves together)
+    bound the work; hitting either leaves ``converged`` false.
+
+    InputErrors: no reference scan, a marker never seen, a marker on an unknown joint, a scan
+    whose data set has no locks, an underdetermined joint (see above).
+    """
+    start = time.perf_counter()
+    if method not in METHODS:
+        raise InputError("solve.method", f"unknown method '{method}' (known: {', '.join(METHODS)})")
+    if robust is not None and robust not in ROBUST_LOSSES:
+        raise InputError("solve.robust", f"unknown robust loss '{robust}' (known: {', '.join(ROBUST_LOSSES)})")
+    if underdetermined not in UNDERDETERMINED:
+        raise InputError("solve.underdetermined", f"expected one of {', '.join(UNDERDETERMINED)}")
+    if not robust_scale > 0 or not outlier_threshold > 0:
+        raise InputError("solve", "robust_scale and outlier_threshold must be positive metres")
+    observed, seen = _validated(spec, observations)
+    obs = observations
+    s_count, m_count = seen.shape
+    names = spec.names
+    marker_joint = np.array([names.index(j) for j in obs.joints], dtype=np.int64)
+    deadline = start + (max_seconds if max_seconds is not None else np.inf)
+    iterations_cap = max_iterations or (200 if method == "lm" else 20000)
+
+    # Which rotations are solved at all: free in some scan. The model gets DOFs only for those.
+    full = kin.kinematic_model(spec)
+    free_full = _pose_locks(full, spec, obs)
+    flagged: list[tuple[str, str]] = []
+    for j, scans in _underdetermined(full, obs, seen, free_full, marker_joint, min_markers).items():
+        joint = names[j]
+        if underdetermined == "error" or j == 0:
+            dataset = obs.datasets[scans[0]]
+            scans = [s for s in scans if obs.datasets[s] == dataset]
+            shown = ", ".join(f"{obs.scans[s]} ({int(seen[s][full.below[j, marker_joint]].sum())} seen)"
+                              for s in scans[:6])
+            more = f" and {len(scans) - 6} more" if len(scans) > 6 else ""
+            raise InputError(f"joint '{joint}'", f"is free in data set '{dataset}' but fewer than {min_markers} "
+                                                 f"markers on it or below it are seen in scans {shown}{more}")
+        if underdetermined == "lock":
+            o = full.rot_offset[j]
+            free_full[scans, o:o + full.rot_size[j]] = False
+        flagged += [(obs.scans[s], joint) for s in scans]
+    rotating = frozenset(names[j] for j in range(full.joint_count)
+                         if j > 0 and full.rot_size[j] and free_full[:, full.rot_offset[j]].any())
+    model = kin.kinematic_model(spec, rotating=rotating, observed=frozenset(obs.joints))
+    pose_free = _pose_locks(model, spec, obs)
+    for j in np.flatnonzero(model.rot_size > 0):  # carry the underdetermined locks over to the new layout
+        if j > 0:
+            o, of = model.rot_offset[j], full.rot_offset[j]
+            pose_free[:, o:o + model.rot_size[j]] &= free_full[:, of:of + 1]
+    pose_scale, global_scale, local_scale = _scaling(model, s_count)
+
+    # Step 2: the reference scan with the default skeleton, placed at its markers' centroid.
+    glob = kin.global_vector(model, kin.Kinematics(model.default_translations, model.default_axes))
+    ref = obs.reference
+    pose = np.zeros((s_count, model.pose_size))
+    chart = np.broadcast_to(np.eye(3), (s_count, model.joint_count, 3, 3)).copy()
+    zero = Params(np.zeros((1, model.pose_size)), glob, np.zeros((m_count, 3)), chart[:1])
+    rot0, origin0 = kin.joint_frames(model, zero)
+    in_ref = seen[ref]
+    pose[ref, kin.BASE_TRANSLATION] = (observed[ref, in_ref] - origin0[0, marker_joint[in_ref]]).mean(axis=0)
+    local = np.zeros((m_count, 3))
+    local[in_ref] = np.einsum("mji,mj->mi", rot0[0, marker_joint[in_ref]],
+                              observed[ref, in_ref] - pose[ref, kin.BASE_TRANSLATION]
+                              - origin0[0, marker_joint[in_ref]])
+    for s in range(s_count):
+        if s != ref:
+            pose[s], chart[s] = _initial_pose(model, glob, local, marker_joint, observed[s], seen[s] & in_ref,
+                                              pose_free[s], pose[ref], chart[ref])
+    params = Params(pose, glob, local, chart)
+
+    # Step 3: m locked, then m free.
+    is_translation = np.array([".translation." in label for label in model.global_labels], dtype=bool)
+    problem = _Problem(model, marker_joint, observed, seen & in_ref[None], pose_free, np.zeros(m_count, dtype=bool),
+                       True, pose_scale, global_scale, local_scale, robust, robust_scale, glob.copy(),
+                       np.where(is_translation, bone_prior, 0.0),
+                       tuple(np.flatnonzero(np.array(obs.datasets) == d) for d in dict.fromkeys(obs.datasets)))
+    # The first solve only has to bring the poses near the valley; its slow tail (a flat valley
+    # while m is held) is cut at a relative decrease of 1e-8 per iteration.
+    params, it1, ok1 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-8)
+    if not in_ref.all():
+        rot, origin = kin.joint_frames(model, params)
+        local = params.local.copy()
+        for m in np.flatnonzero(~in_ref):
+            where = seen[:, m]
+            rel = observed[where, m] - origin[where, marker_joint[m]]
+            local[m] = np.einsum("sji,sj->si", rot[where, marker_joint[m]], rel).mean(axis=0)
+        params = replace(params, local=local)
+    problem = replace(problem, active=seen, marker_free=np.ones(m_count, dtype=bool))
+    params, it2, ok2 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
+
+    # Report.
+    final = _terms(problem, params, jacobian=False)
+    distance = np.where(seen, np.linalg.norm(final.residual, axis=-1), np.nan)
+    kinematics = kin.kinematics_of(model, params.glob)
+    poses = kin.poses_of(model, params)
+    with np.errstate(invalid="ignore"):
+        per_scan = np.sqrt(np.nanmean(distance ** 2, axis=1))
+        per_marker = np.sqrt(np.nanmean(distance ** 2, axis=0))
+    pairs = np.argwhere(np.nan_to_num(distance, nan=0.0) > outlier_threshold)
+    outliers = sorted((Outlier(obs.scans[s], obs.labels[m], float(distance[s, m])) for s, m in pairs),
+                      key=lambda o: -o.distance)
+    return SolveResult(
+        method=method, robust=robust, joints=names, scans=tuple(obs.scans), kinematics=kinematics, poses=poses,
+        local_markers=LocalMarkers(tuple(obs.labels), tuple(obs.joints), params.local.copy()),
+        frames=kin.frames(model.parents, kinematics, poses), residuals=distance, residual_scan=per_scan,
+        residual_marker=per_marker, rms=float(np.sqrt(np.nanmean(distance ** 2))), outliers=tuple(outliers),
+        underdetermined=tuple(flagged), iterations=it1 + it2, seconds=time.perf_counter() - start, cost=final.cost,
+        converged=ok1 and ok2,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# IK with fixed kinematics.
+
+def solve_pose(spec: SkeletonSpec, kinematics: Kinematics, local_markers: LocalMarkers, frame_positions: Array,
+               dataset: str | None = None, initial: Poses | None = None, *, max_iterations: int = 50) -> PoseFit:
+    """Poses for new marker frames with the kinematics and local markers held fixed (held-out poses, mocap).
+
+    ``frame_positions (M, 3)`` or ``(F, M, 3)`` metres in ``local_markers`` order, NaN where not
+    seen. ``dataset``: apply that data set's locks (None: only the ``"all"`` locks). ``initial``:
+    poses to start from (length 1, broadcast, or F), e.g. the previous frame's; without it each
+    frame starts from a joint-by-joint rigid fit. A joint with no marker seen on or below it
+    keeps its initial rotation (zero without ``initial``) and is listed in ``PoseFit.locked``.
+    Frames are independent; they are solved together (one block each) with Levenberg-Marquardt.
+    """
+    frames_in = np.asarray(frame_positions, dtype=np.float64)
+    single = frames_in.ndim == 2
+    frames_in = frames_in[None] if single else frames_in
+    m_count = len(local_markers.labels)
+    if frames_in.ndim != 3 or frames_in.shape[1:] != (m_count, 3):
+        raise InputError("frame_positions", f"expected shape (M, 3) or (F, M, 3) with M = {m_count}, "
+                                            f"got {np.shape(frame_positions)}")
+    names = spec.names
+    for label, joint in zip(local_markers.labels, local_markers.joints, strict=True):
+        if joint not in names:
+            raise InputError(f"marker '{label}'", f"rides on unknown joint '{joint}'")
+    locks = spec.locked(dataset) if dataset is not None else frozenset(dict(spec.locks).get("all", ()))
+    seen = np.all(np.isfinite(frames_in), axis=-1)
+    observed = np.where(seen[..., None], frames_in, 0.0)
+    f_count = frames_in.shape[0]
+    marker_joint = np.array([names.index(j) for j in local_markers.joints], dtype=np.int64)
+
+    rotating = frozenset(j.name for j in spec.joints if j.kind in ("quaternion", "axis") and j.name not in locks)
+    model = kin.kinematic_model(spec, rotating=rotating, fixed=kinematics)
+    local = np.asarray(local_markers.positions, dtype=np.float64)
+    if initial is None:
+        start = Params(np.zeros((f_count, model.pose_size)), np.zeros(0), local,
+                       np.broadcast_to(np.eye(3), (f_count, model.joint_count, 3, 3)).copy())
+    else:
+        if len(initial) not in (1, f_count):
+            raise InputError("initial", f"expected 1 or {f_count} poses, got {len(initial)}")
+        take = np.zeros(f_count, dtype=np.int64) if len(initial) == 1 else np.arange(f_count)
+        start = kin.params_of(model, kinematics, Poses(initial.base_translation[take], initial.rotations[take],
+                                                       initial.angles[take]), local)
+    counts = seen.astype(np.int64) @ model.below[:, marker_joint].T.astype(np.int64)  # (F, J)
+    pose_free = np.ones((f_count, model.pose_size), dtype=bool)
+    locked_pairs = []
+    for j in np.flatnonzero(model.rot_size > 0):
+        blind = counts[:, j] == 0
+        o = model.rot_offset[j]
+        pose_free[blind, o:o + model.rot_size[j]] = False
+        if j == 0:
+            pose_free[blind, kin.BASE_TRANSLATION] = False
+        locked_pairs += [(int(f), names[j]) for f in np.flatnonzero(blind)]
+    pose, chart = start.pose.copy(), start.chart.copy()
+    if initial is None:
+        for f in range(f_count):
+            pose[f], chart[f] = _initial_pose(model, np.zeros(0), local, marker_joint, observed[f], seen[f],
+                                              pose_free[f], pose[f], chart[f])
+    pose_scale, _, _ = _scaling(model, f_count)
+    problem = _Problem(model, marker_joint, observed, seen, pose_free, np.zeros(m_count, dtype=bool), False,
+                       pose_scale, np.zeros(0), 1.0, None, 1.0, np.zeros(0), np.zeros(0), (np.arange(f_count),))
+    params, iterations, _ = _levenberg_marquardt(problem, Params(pose, np.zeros(0), local, chart), max_iterations,
+                                                 np.inf)
+    residual = np.linalg.norm(_terms(problem, params, jacobian=False).residual, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(np.sum(residual ** 2, axis=1) / seen.sum(axis=1))
+    return PoseFit(kin.poses_of(model, params), rms, tuple(locked_pairs), iterations)
+

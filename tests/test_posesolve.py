@@ -1,0 +1,369 @@
+"""Eq. 3's solve: exact recovery on a known skeleton, locks, mirrors, both minimisers, robust loss,
+input errors, IK with fixed kinematics, and a virtual session's skin markers."""
+
+from __future__ import annotations
+
+import json
+import re
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.core import kinematics as kin
+from pipeline.core.posesolve import MarkerObservations, solve, solve_pose
+from pipeline.core.rotations import quat_from_axis_angle, quat_to_matrix
+from pipeline.errors import InputError
+from pipeline.skeleton import load_skeleton
+from pipeline.synth.session import synthesize
+
+RIGHT_ARM = ("r_clavicle", "r_shoulder", "r_elbow", "r_forearm", "r_wrist")
+# Marker counts per joint, as on the virtual subject: none on the elbow's bend frame.
+MARKERS_PER_JOINT = {"base": 5, "waist": 5, "abdomen": 6, "l_clavicle": 4, "l_shoulder": 5, "l_forearm": 5,
+                     "l_wrist": 4}
+TORSO_JOINTS = ("base", "waist")  # painted for torso scans only; the rest for arm and shoulder scans
+
+
+@dataclass(frozen=True)
+class Truth:
+    """A known skeleton, poses and markers, generated with the model's own forward kinematics."""
+
+    observations: MarkerObservations
+    kinematics: kin.Kinematics
+    poses: kin.Poses
+    local: np.ndarray
+    model: kin.KinematicModel
+
+
+def _gauge_fixed(model: kin.KinematicModel, glob: np.ndarray) -> np.ndarray:
+    """Slide each axis joint along its axis to where the solver's gauge residual is zero."""
+    glob = glob.copy()
+    for _ in range(3):  # each residual depends on its own joint's translation only: one pass is exact
+        kinematics = kin.kinematics_of(model, glob)
+        r, _ = kin.gauge_residuals(model, glob)
+        rows = [g[0] for g in sorted(set(model.global_joints))
+                if model.trans_offset[g[0]] >= 0 and model.axis_offset[g[0]] >= 0]
+        for residual, j in zip(r, rows, strict=True):
+            a, p = kinematics.axes[j], model.parents[j]
+            a_p = kinematics.axes[p] if model.kinds[p] == "axis" else np.zeros(3)
+            slope = a @ a - (a @ a_p) ** 2
+            glob[model.trans_offset[j]:model.trans_offset[j] + 3] -= residual / slope * a
+    return glob
+
+
+def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder",) * 4 + ("torso",) * 3,
+           noise: float = 0.0) -> Truth:
+    spec = load_skeleton()
+    model = kin.kinematic_model(spec)
+    rng = np.random.default_rng(seed)
+    template = kin.global_vector(model, kin.Kinematics(model.default_translations, model.default_axes))
+    glob = template + np.where([".translation." in g for g in model.global_labels],
+                               rng.normal(scale=0.01, size=model.global_size),
+                               rng.normal(scale=0.1, size=model.global_size))
+    glob = _gauge_fixed(model, glob)
+    kinematics = kin.kinematics_of(model, glob)
+
+    datasets = ("reference", *datasets)
+    s_count = len(datasets)
+    rotations = np.tile([1.0, 0.0, 0.0, 0.0], (s_count, model.joint_count, 1))
+    angles = np.zeros((s_count, model.joint_count))
+    base = np.array([0.0, 1.0, 0.2]) + rng.normal(scale=0.05, size=(s_count, 3))
+    for s, dataset in enumerate(datasets):
+        if s:
+            rotations[s, 0] = quat_from_axis_angle(rng.normal(size=3), rng.uniform(-0.3, 0.3))
+        locked = spec.locked(dataset)
+        for j, name in enumerate(model.names):
+            if s == 0 or name in locked or model.kinds[j] not in ("quaternion", "axis"):
+                continue
+            if model.kinds[j] == "quaternion":
+                rotations[s, j] = quat_from_axis_angle(rng.normal(size=3), rng.uniform(-0.6, 0.6))
+            else:
+                angles[s, j] = rng.uniform(-1.2, 1.2)
+                rotations[s, j] = quat_from_axis_angle(kinematics.axes[j], angles[s, j])
+    poses = kin.Poses(base, rotations, angles)
+
+    joints = [j for j, n in MARKERS_PER_JOINT.items() for _ in range(n)]
+    marker_joint = np.array([model.index(j) for j in joints])
+    local = np.empty((len(joints), 3))
+    for m, j in enumerate(marker_joint):
+        child = np.flatnonzero(model.parents == j)
+        along = 0.5 * kinematics.bone_translations[child[0]] if child.size else np.zeros(3)
+        local[m] = along + rng.normal(scale=0.05, size=3)
+    params = kin.params_of(model, kinematics, poses, local)
+    positions = kin.marker_positions(model, params, marker_joint)
+    positions += rng.normal(scale=noise, size=positions.shape)
+    torso = np.isin(joints, TORSO_JOINTS)
+    abdomen = np.array(joints) == "abdomen"
+    for s, dataset in enumerate(datasets):
+        painted = np.ones(len(joints), dtype=bool) if dataset == "reference" else \
+            (torso | abdomen) if dataset == "torso" else ~torso
+        hidden = ~painted
+        if s:  # one dropout per scan, from a joint that keeps at least four
+            candidates = [m for m in np.flatnonzero(painted) if MARKERS_PER_JOINT[joints[m]] >= 5]
+            hidden[rng.choice(candidates)] = True
+        positions[s, hidden] = np.nan
+    scans = tuple("reference" if d == "reference" else f"{d}_{s:02d}" for s, d in enumerate(datasets))
+    obs = MarkerObservations(scans, datasets, tuple(f"M{m:02d}" for m in range(len(joints))), tuple(joints),
+                             positions, 0)
+    return Truth(obs, kinematics, poses, local, model)
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return load_skeleton()
+
+
+@pytest.fixture(scope="module")
+def exact():
+    return _truth()
+
+
+@pytest.fixture(scope="module")
+def exact_solution(spec, exact):
+    return solve(spec, exact.observations, bone_prior=0.0)
+
+
+def _same_rotations(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest difference between rotation matrices of two quaternion arrays (sign-free)."""
+    return float(np.abs(quat_to_matrix(a) - quat_to_matrix(b)).max())
+
+
+def test_exact_markers_are_recovered(spec, exact, exact_solution):
+    r = exact_solution
+    assert r.converged and r.method == "lm"
+    assert r.rms < 1e-9 and np.nanmax(r.residuals) < 1e-8
+    np.testing.assert_allclose(r.local_markers.positions, exact.local, atol=1e-6)
+    # The reference scan fixes the gauge completely (with the axis-slide gauge the truth was put in):
+    # every solved bone translation and axis comes back, not just the marker positions.
+    solved = [j for j in range(exact.model.joint_count) if exact.model.trans_offset[j] >= 0]
+    np.testing.assert_allclose(r.kinematics.bone_translations[solved], exact.kinematics.bone_translations[solved],
+                               atol=1e-6)
+    axis_joints = np.flatnonzero(exact.model.axis_offset >= 0)
+    np.testing.assert_allclose(r.kinematics.axes[axis_joints], exact.kinematics.axes[axis_joints], atol=1e-6)
+    np.testing.assert_allclose(r.poses.base_translation, exact.poses.base_translation, atol=1e-6)
+    assert _same_rotations(r.poses.rotations, exact.poses.rotations) < 1e-6
+    np.testing.assert_allclose(r.poses.angles, exact.poses.angles, atol=1e-6)
+    # Frames are the forward kinematics of the solved pose; the markers reproduce the observations.
+    frames = kin.frames(exact.model.parents, r.kinematics, r.poses)
+    np.testing.assert_allclose(r.frames, frames, atol=1e-12)
+    assert r.frames.shape == (len(r.scans), len(r.joints), 4, 4)
+    assert np.all(r.poses.rotations[..., 0] >= 0.0)
+
+
+def test_locks_reference_and_mirrors_hold(spec, exact, exact_solution):
+    r = exact_solution
+    names = r.joints
+    identity = np.array([1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(r.poses.rotations[0], np.tile(identity, (len(names), 1)))  # base included
+    assert np.all(r.poses.angles[0] == 0.0)
+    for s, dataset in enumerate(exact.observations.datasets):
+        for name in spec.locked(dataset):
+            j = names.index(name)
+            np.testing.assert_array_equal(r.poses.rotations[s, j], identity, err_msg=f"{dataset} {name}")
+            assert r.poses.angles[s, j] == 0.0
+    for name in RIGHT_ARM:
+        assert np.all(r.poses.rotations[:, names.index(name)] == identity)
+    mirror = kin.MIRROR
+    for joint in spec.joints:
+        if joint.mirror:
+            j, o = names.index(joint.name), names.index(joint.mirror)
+            np.testing.assert_array_equal(r.kinematics.bone_translations[j], mirror @ r.kinematics.bone_translations[o])
+            np.testing.assert_array_equal(r.kinematics.axes[j], -mirror @ r.kinematics.axes[o])
+    # Fixed translations stay at the template's.
+    for name in ("waist", "l_hand", "r_hand"):
+        np.testing.assert_array_equal(r.kinematics.bone_translations[names.index(name)],
+                                      spec.joint(name).translation)
+
+
+def test_both_methods_reach_the_same_minimum(spec):
+    truth = _truth(seed=2, datasets=("arm", "shoulder", "torso"), noise=0.001)  # small: L-BFGS-B is slow
+    lm = solve(spec, truth.observations, method="lm")
+    lbfgsb = solve(spec, truth.observations, method="lbfgsb")
+    assert lm.converged and lbfgsb.converged
+    assert 0.0005 < lm.rms < 0.002  # the noise, less what the fit absorbs
+    assert abs(lbfgsb.cost - lm.cost) <= 1e-5 * lm.cost
+    np.testing.assert_allclose(lbfgsb.residuals, lm.residuals, atol=2e-5)
+    np.testing.assert_allclose(lbfgsb.kinematics.bone_translations, lm.kinematics.bone_translations, atol=2e-4)
+    assert lm.iterations < lbfgsb.iterations
+
+
+def test_robust_loss_flags_a_mislabelled_marker(spec, exact):
+    obs = exact.observations
+    positions = obs.positions.copy()
+    s = obs.scans.index("arm_02")
+    m = next(m for m, j in enumerate(obs.joints) if j == "l_shoulder" and np.isfinite(positions[s, m, 0]))
+    positions[s, m] += [0.024, 0.0, 0.032]  # the dot labelled m is a neighbour's, 4 cm away
+    mislabelled = replace(obs, positions=positions)
+    robust = solve(spec, mislabelled, robust="soft_l1", bone_prior=0.0)
+    plain = solve(spec, mislabelled, bone_prior=0.0)
+    assert [(o.scan, o.label) for o in robust.outliers] == [("arm_02", obs.labels[m])]
+    assert robust.outliers[0].distance > 0.035
+    others, plain_others = robust.residuals.copy(), plain.residuals.copy()
+    others[s, m] = plain_others[s, m] = np.nan
+    assert np.nanmax(others) < 0.002  # the other markers fit almost as if the label were right
+    assert np.nanmax(plain_others) > 3 * np.nanmax(others)  # least squares smears the error around
+
+
+def test_underdetermined_joint_is_an_error_naming_joint_and_scans(spec, exact):
+    obs = exact.observations
+    positions = obs.positions.copy()
+    wrist = [m for m, j in enumerate(obs.joints) if j == "l_wrist"]
+    for scan in ("arm_01", "arm_03"):
+        positions[obs.scans.index(scan), wrist[:2]] = np.nan  # 2 of 4 left
+    short = replace(obs, positions=positions)
+    with pytest.raises(InputError, match=re.escape("joint 'l_wrist': is free in data set 'arm' but fewer than 3 "
+                                                   "markers on it or below it are seen in scans arm_01 (2 seen), "
+                                                   "arm_03 (2 seen)")):
+        solve(spec, short)
+    locked = solve(spec, short, underdetermined="lock", bone_prior=0.0)
+    assert set(locked.underdetermined) == {("arm_01", "l_wrist"), ("arm_03", "l_wrist")}
+    j = locked.joints.index("l_wrist")
+    assert locked.poses.angles[obs.scans.index("arm_01"), j] == 0.0
+    allowed = solve(spec, short, underdetermined="allow", bone_prior=0.0)
+    assert allowed.rms < 1e-8  # two markers still determine a single angle
+
+
+def test_bad_observations_are_input_errors(spec, exact):
+    obs = exact.observations
+    positions = obs.positions.copy()
+    positions[:, 3] = np.nan
+    with pytest.raises(InputError, match="marker 'M03': is never seen in any scan"):
+        solve(spec, replace(obs, positions=positions))
+    with pytest.raises(InputError, match="no reference scan"):
+        solve(spec, replace(obs, reference=len(obs.scans)))
+    with pytest.raises(InputError, match="scan 'arm_01': data set 'legs' has no \\[locks\\] entry"):
+        solve(spec, replace(obs, datasets=("reference", "legs", *obs.datasets[2:])))
+    with pytest.raises(InputError, match="marker 'M00': rides on unknown joint 'pelvis'"):
+        solve(spec, replace(obs, joints=("pelvis", *obs.joints[1:])))
+    with pytest.raises(InputError, match=r"observations\.positions"):
+        solve(spec, replace(obs, positions=positions[:, :-1]))
+    with pytest.raises(InputError, match=r"solve\.method"):
+        solve(spec, obs, method="newton")
+
+
+def test_solve_pose_with_fixed_kinematics(spec, exact, exact_solution):
+    """New frames (held out of the solve) from their markers: exact, cold or warm, one or many."""
+    frames = _truth(seed=5, datasets=("arm", "shoulder", "torso"))
+    # Same skeleton and markers as `exact` (seed 0), new poses: rebuild their markers with exact's model.
+    params = kin.params_of(exact.model, exact.kinematics, frames.poses, exact.local)
+    marker_joint = np.array([exact.model.index(j) for j in exact.observations.joints])
+    positions = kin.marker_positions(exact.model, params, marker_joint)[1:]  # skip the neutral pose
+    expected = kin.poses_of(exact.model, params)
+    positions[0, 7] = np.nan  # a marker lost in the first frame
+    local = exact_solution.local_markers
+    fit = solve_pose(spec, exact_solution.kinematics, local, positions)
+    assert len(fit.poses) == 3 and np.all(fit.residual < 1e-9) and fit.locked == ()
+    assert _same_rotations(fit.poses.rotations, expected.rotations[1:]) < 1e-6
+    np.testing.assert_allclose(fit.poses.angles, expected.angles[1:], atol=1e-6)
+    np.testing.assert_allclose(fit.poses.base_translation, expected.base_translation[1:], atol=1e-6)
+    # Warm start from the previous frame, one frame at a time.
+    warm = solve_pose(spec, exact_solution.kinematics, local, positions[1], initial=fit.poses.scan(0))
+    assert warm.residual[0] < 1e-9
+    assert _same_rotations(warm.poses.rotations[0], expected.rotations[2]) < 1e-6
+    # A frame where nothing on the hand is seen: the wrist keeps its initial angle and is reported.
+    blind = positions[1].copy()
+    blind[[m for m, j in enumerate(local.joints) if j == "l_wrist"]] = np.nan
+    held = solve_pose(spec, exact_solution.kinematics, local, blind, dataset="arm")
+    assert held.locked == ((0, "l_wrist"),) and held.residual[0] < 1e-9
+    assert held.poses.angles[0, local_index(spec, "l_wrist")] == 0.0
+    with pytest.raises(InputError, match="frame_positions"):
+        solve_pose(spec, exact_solution.kinematics, local, positions[:, :3])
+    with pytest.raises(InputError, match="marker 'M00': rides on unknown joint"):
+        solve_pose(spec, exact_solution.kinematics, replace(local, joints=("hip", *local.joints[1:])), blind)
+
+
+def local_index(spec, name: str) -> int:
+    return spec.names.index(name)
+
+
+# ----------------------------------------------------------------------------------------------
+# A virtual session: skin markers that slide over the body, as on a person.
+
+NOISE = 0.0005
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("virtual") / "session"
+    synthesize(root, "quick", seed=0)
+    return root
+
+
+def _session_observations(root: Path, rng: np.random.Generator) -> tuple[MarkerObservations, dict]:
+    """The true positions of the visible markers plus Gaussian noise; markers never seen are dropped."""
+    truth = json.loads((root / "truth" / "truth.json").read_text())
+    with open(root / "markerset.toml", "rb") as handle:
+        joint_of = {m["label"]: m["joint"] for m in tomllib.load(handle)["markers"]}
+    scans = ["reference", *(s for s in truth["scans"] if s != "reference")]
+    positions, centres = [], {}
+    for scan in scans:
+        with np.load(root / "truth" / "scans" / f"{scan}.npz") as data:
+            p = data["markers"] + rng.normal(scale=NOISE, size=data["markers"].shape)
+            p[~data["marker_visible"]] = np.nan
+            positions.append(p)
+            centres[scan] = dict(zip(truth["joint_names"], data["joint_centres"], strict=True))
+    positions = np.array(positions)
+    keep = np.isfinite(positions[..., 0]).any(axis=0)
+    labels = tuple(label for label, k in zip(truth["marker_labels"], keep, strict=True) if k)
+    obs = MarkerObservations(tuple(scans), tuple(truth["scans"][s]["dataset"] for s in scans), labels,
+                             tuple(joint_of[label] for label in labels), positions[:, keep], 0)
+    return obs, centres
+
+
+def _rigid_reference_fit(obs: MarkerObservations) -> float:
+    """RMS (metres) of the best rigid motion of each joint's markers from the reference scan to each
+    scan (joints with three or more markers seen in both): the residual a perfect rigid segment would
+    leave if the markers kept their reference-scan layout, a yardstick for how far the skin slides."""
+    squares = []
+    for s in range(1, len(obs.scans)):
+        for joint in set(obs.joints):
+            sel = np.array([j == joint for j in obs.joints]) & np.isfinite(obs.positions[s, :, 0]) \
+                & np.isfinite(obs.positions[0, :, 0])
+            if sel.sum() < 3:
+                continue
+            a, b = obs.positions[0, sel], obs.positions[s, sel]
+            a, b = a - a.mean(axis=0), b - b.mean(axis=0)
+            u, _, vt = np.linalg.svd(a.T @ b)
+            rot = vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
+            squares.append(np.sum((a @ rot.T - b) ** 2, axis=1))
+    return float(np.sqrt(np.mean(np.concatenate(squares))))
+
+
+def test_virtual_session_skin_markers(spec, session, capsys):
+    obs, centres = _session_observations(session, np.random.default_rng(0))
+    joint_of = dict(zip(obs.labels, obs.joints, strict=True))
+    spec_checked = load_skeleton(markers=joint_of)
+    with pytest.raises(InputError, match=r"joint 'l_wrist': is free in data set '\w+' but fewer than 3 markers"):
+        solve(spec_checked, obs)  # the hand is nearly hidden in a few scans
+    result = solve(spec_checked, obs, underdetermined="allow")
+    rigid = _rigid_reference_fit(obs)
+    assert result.converged
+    # Markers ride on skin that slides and bulges (DQS skinning, muscle correctives, a twist spread
+    # over two bones): one free rigid body per joint and scan, moving the reference scan's markers,
+    # leaves `rigid` (6-7 mm); the skeleton, one set of kinematics and local markers for all scans,
+    # does no worse. A 2 mm RMS is out of reach of any rigid-segment model of these markers.
+    assert result.rms <= 1.05 * rigid
+    assert result.residual_scan[0] < 0.003  # the reference scan (the neutral pose)
+    frame = result.frames[0]
+
+    def solved(a: str, b: str) -> float:
+        return float(np.linalg.norm(frame[result.joints.index(b), :3, 3] - frame[result.joints.index(a), :3, 3]))
+
+    def true(a: str, b: str) -> float:
+        return float(np.linalg.norm(centres["reference"][b] - centres["reference"][a]))
+
+    bones = {"clavicle": (("l_clavicle", "l_shoulder"), ("clavicle.L", "upperarm01.L")),
+             "upper arm": (("l_shoulder", "l_elbow"), ("upperarm01.L", "lowerarm01.L")),
+             "forearm": (("l_elbow", "l_wrist"), ("lowerarm01.L", "wrist.L"))}
+    errors = {name: solved(*ours) - true(*theirs) for name, (ours, theirs) in bones.items()}
+    elbow_error = np.linalg.norm(frame[result.joints.index("l_elbow"), :3, 3] - centres["reference"]["lowerarm01.L"])
+    with capsys.disabled():
+        print(f"\nvirtual quick session: {len(obs.scans)} scans, {len(obs.labels)} markers, "
+              f"RMS {result.rms * 1000:.2f} mm (rigid fit per segment {rigid * 1000:.2f} mm), "
+              f"{result.iterations} iterations, {result.seconds:.1f} s; bone length errors (mm): "
+              + ", ".join(f"{k} {v * 1000:+.1f}" for k, v in errors.items())
+              + f"; elbow centre {elbow_error * 1000:.1f} mm off")
+    assert abs(errors["forearm"]) < 0.010 and abs(errors["clavicle"]) < 0.015 and abs(errors["upper arm"]) < 0.025
+    assert elbow_error < 0.010
