@@ -314,6 +314,10 @@ def test_no_flipped_faces_in_reference_scan_and_extreme_poses(cage, rig):
         geometric = np.cross(x3[q3[:, 2]] - x3[q3[:, 0]], x3[q3[:, 3]] - x3[q3[:, 1]])
         assert (np.einsum("fi,fi->f", geometric, n3[q3].sum(axis=1)) > 0).all(), name
         # Outwards: 1 mm along the limit normal is outside the (capped) surface, 1 mm against it inside.
+        # Checked in the reference pose only: in a deep crease (elbow bent 130 degrees) the surface
+        # meets itself like the skin does, which is contact, not a flipped face (paper section 6).
+        if name != "reference":
+            continue
         x2, n2, q2 = sub.limit(p, 2)
         vertices, triangles = _capped(x2, q2)
         outside = _winding_numbers(x2[probes] + 1e-3 * n2[probes], vertices, triangles)

@@ -15,7 +15,8 @@ segment moves nearly rigidly, so the labeller fits one rigid motion per segment,
 4. Every label gets a confidence from its residual and from how close the nearest alternative is
    (another marker of the same colour, or another dot); an ambiguous one is *doubtful*, never
    silently trusted. Segments whose motion fewer than four markers support give doubtful labels
-   only (three markers fit any rigid motion exactly, so they verify nothing).
+   only (three markers fit any rigid motion exactly, so they verify nothing), unless the three
+   keep the segment attached where its trusted parent carries it.
 """
 
 from __future__ import annotations
@@ -39,7 +40,11 @@ MAX_TRIPLETS = 120
 MIN_SUPPORT = 4
 """Markers a segment's motion must explain before its labels are trusted: three always fit a
 rigid motion exactly (any three dots with the right colours and distances do), so only a fourth
-verifies it."""
+verifies it, or (for three) the segment staying close to where its trusted parent carries it
+(within :data:`ATTACH_TRUSTED`)."""
+ATTACH_TRUSTED = 0.04
+"""A three-marker fit is trusted when its marker nearest the joint moves at most this (metres)
+relative to the parent's motion."""
 
 
 @dataclass(frozen=True)
@@ -129,6 +134,7 @@ def label_dots(reference: NDArray[np.float64], marker_colour: NDArray[np.int64],
     translations = np.zeros((n_seg, 3))
     inliers = np.zeros(n_seg, dtype=np.int64)
     fitted = np.zeros(n_seg, dtype=bool)
+    trusted = np.zeros(n_seg, dtype=bool)
     assigned = np.full(len(dots), -1, dtype=np.int64)
     weak = np.zeros(len(dots), dtype=bool)
     usable = painted & np.isfinite(reference).all(axis=1)
@@ -171,7 +177,10 @@ def label_dots(reference: NDArray[np.float64], marker_colour: NDArray[np.int64],
             r, t = kabsch(ref[rows], dots[cols])
         rotations[g], translations[g], inliers[g], fitted[g] = r, t, len(rows), len(rows) >= 3
         assigned[cols] = members[rows]
-        weak[cols] = len(rows) < MIN_SUPPORT
+        attached = parent >= 0 and trusted[parent] and np.min(np.linalg.norm(
+            (ref @ r.T + t) - (ref @ base_r.T + base_t), axis=1)) <= ATTACH_TRUSTED
+        trusted[g] = len(rows) >= MIN_SUPPORT or (len(rows) == 3 and attached)
+        weak[cols] = not trusted[g]
 
     confidence, doubtful = _confidence(reference, marker_colour, marker_segment, usable, rotations, translations,
                                        dots, dot_colour, assigned, gate)

@@ -94,26 +94,35 @@ def _find(scan_layer: Path, model: MarkerModel) -> Dots:
     return find_dots(points, faces, colours, model.palette, model.dot_radius)
 
 
-def hand_labelled(dots: Dots, hand: dict[str, np.ndarray], model: MarkerModel, where: Path) -> dict[int, int]:
-    """Match hand labels to dots: ``{dot index: marker index}``; a click with no dot of its colour near is an error."""
-    out: dict[int, int] = {}
+def hand_labelled(dots: Dots, hand: dict[str, np.ndarray],
+                  model: MarkerModel) -> tuple[dict[int, int], dict[int, np.ndarray]]:
+    """Match hand labels to dots.
+
+    Returns ``({dot index: marker index}, {marker index: click})``: a click on a dot of the
+    marker's colour (within two dot radii) names that dot; a click where the finder found no such
+    dot (a dot it rejected, e.g. cut by a hole) stands for the marker itself, at the click.
+    """
+    on_dots: dict[int, int] = {}
+    clicks: dict[int, np.ndarray] = {}
     for label, click in sorted(hand.items()):
         m = model.labels.index(label)
         distance = np.linalg.norm(dots.positions - click, axis=1) if len(dots) else np.zeros(0)
         distance = np.where(dots.colour == model.colour[m], distance, np.inf)
-        if not len(distance) or distance.min() > HAND_LABEL_RADII * model.dot_radius:
-            nearest = distance.min() * 1000 if len(distance) else np.inf
-            raise InputError(where, f"label '{label}' ({model.colour_names[model.colour[m]]}) is not on a dot of "
-                                    f"that colour (nearest is {nearest:.1f} mm away)")
-        out[int(np.argmin(distance))] = m
-    return out
+        if len(distance) and distance.min() <= HAND_LABEL_RADII * model.dot_radius:
+            on_dots[int(np.argmin(distance))] = m
+        else:
+            clicks[m] = np.asarray(click, dtype=np.float64)
+    return on_dots, clicks
 
 
-def reference_positions(dots: Dots, hand: dict[str, np.ndarray], model: MarkerModel, where: Path) -> np.ndarray:
+def reference_positions(dots: Dots, hand: dict[str, np.ndarray], model: MarkerModel) -> np.ndarray:
     """``(M, 3)`` marker positions on the reference scan (metres), NaN for unlabelled markers."""
     reference = np.full((len(model.labels), 3), np.nan)
-    for d, m in hand_labelled(dots, hand, model, where).items():
+    on_dots, clicks = hand_labelled(dots, hand, model)
+    for d, m in on_dots.items():
         reference[m] = dots.positions[d]
+    for m, click in clicks.items():
+        reference[m] = click
     return reference
 
 
@@ -149,6 +158,16 @@ def _records(found: Found, marker: np.ndarray, doubtful: np.ndarray, confidence:
     return records
 
 
+def _click_records(clicks: dict[int, np.ndarray], model: MarkerModel) -> list:
+    """Markers a person labelled where the finder found no dot: at the click, trusted, 0 samples."""
+    from pipeline.usd.markers import MarkerRecord
+
+    return [MarkerRecord(label=model.labels[m], colour=model.colour_names[model.colour[m]],
+                         rgb=tuple(float(c) for c in model.palette[model.colour[m]]), joint=model.joints[m],
+                         position=tuple(float(c) for c in click), confidence=1.0, status="labelled", source="hand",
+                         samples=0) for m, click in sorted(clicks.items())]
+
+
 def _hand_labels(session: Session, scan: ScanSpec) -> dict[str, np.ndarray]:
     if scan.labels is None:
         return {}
@@ -179,7 +198,7 @@ def run(context: StageContext) -> StageReport:
         return StageReport(NAME, "skipped", f"{len(session.scans)} scans up to date")
 
     ref_dots = _find(layout.scan_layer(ref_spec.name), model)
-    reference = reference_positions(ref_dots, _hand_labels(session, ref_spec), model, ref_spec.labels)
+    reference = reference_positions(ref_dots, _hand_labels(session, ref_spec), model)
     jobs = [MarkersJob(s, layout.scan_layer(s.name), model, None if s.name == ref_spec.name else reference)
             for s in session.scans]
     outcomes = context.executor.map(_detect, jobs, label=f"markers on {len(jobs)} scans")
@@ -201,11 +220,15 @@ def run(context: StageContext) -> StageReport:
         if f.labels is not None:
             marker, doubtful = new_marker[f.scan.name].copy(), f.labels.doubtful.copy()
         hand = _hand_labels(session, f.scan)
+        clicks: dict[int, np.ndarray] = {}
         if hand:  # a person's labels win: they replace whatever the labeller said
-            for d, m in hand_labelled(f.dots, hand, model, f.scan.labels).items():
+            on_dots, clicks = hand_labelled(f.dots, hand, model)
+            for d, m in on_dots.items():
                 marker[marker == m] = -1
                 marker[d], doubtful[d], confidence[d], source[d] = m, False, 1.0, "hand"
-        records = _records(f, marker, doubtful, confidence, source, model)
+            for m in clicks:
+                marker[marker == m] = -1
+        records = _records(f, marker, doubtful, confidence, source, model) + _click_records(clicks, model)
         stage = markers_stage(f.scan.name, layout.scan_layer(f.scan.name).name, records, model.dot_radius, palette,
                               {"stage": NAME, "version": __version__, "digest": prov.digest()})
         save_stage_atomically(stage, layout.markers_layer(f.scan.name), prov)

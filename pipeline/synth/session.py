@@ -56,6 +56,8 @@ PRESETS = {
     "quick": Preset("quick", 0.006, 0.0025, 0.006, 12),
 }
 NOISE_SIGMA = 0.0005
+CLICKABLE_SAMPLES = 3
+"""A dot with this many samples (in any view, whole or cut) is one a person labels by hand."""
 VISIBLE_FRACTION = 0.5
 """A marker counts as visible when one view recorded at least this share of its dot's samples,
 none of them on the edge of that view's range data (a dot cut by a hole is not wholly seen)."""
@@ -104,6 +106,7 @@ def _scan_one(job: ScanJob) -> dict[str, Any]:
     # Visibility and the clicked position of each painted dot, from the samples within its radius.
     counts = np.zeros(len(markers), dtype=np.int64)
     clicked = np.full((len(markers), 3), np.nan)
+    clickable = np.zeros(len(markers), dtype=bool)
     edge = boundary_vertices(result.faces, len(result.points))
     for m in painted:
         near = np.flatnonzero(np.linalg.norm(result.points - markers[m], axis=1) <= job.config.dot_radius)
@@ -111,6 +114,7 @@ def _scan_one(job: ScanJob) -> dict[str, Any]:
             whole = [v for v in np.unique(result.view[near]) if not edge[near[result.view[near] == v]].any()]
             counts[m] = max((int((result.view[near] == v).sum()) for v in whole), default=0)
             clicked[m] = result.points[near].mean(axis=0)
+            clickable[m] = len(near) >= CLICKABLE_SAMPLES
     visible = counts >= VISIBLE_FRACTION * _expected_dot_samples(job.config)
 
     joints = posing.joint_centres(subject, job.plan.pose)
@@ -123,7 +127,7 @@ def _scan_one(job: ScanJob) -> dict[str, Any]:
         "marker_samples": counts,
     })
     return {"name": job.plan.name, "points": len(result.points), "faces": len(result.faces),
-            "painted": len(painted), "visible": int(visible.sum()), "clicked": clicked, "visible_mask": visible,
+            "painted": len(painted), "visible": int(visible.sum()), "clicked": clicked, "clickable": clickable,
             "joint_names": sorted(joints)}
 
 
@@ -189,10 +193,11 @@ def _write_markerset(path: Path, placement: MarkerPlacement, dot_radius: float) 
 
 
 def _write_reference_labels(path: Path, placement: MarkerPlacement, reference: dict[str, Any]) -> None:
-    """The reference scan's hand labels: each visible dot where a person would click it (its centre)."""
+    """The reference scan's hand labels: every dot a person can see, where they would click it (the
+    centre of its samples), even a dot cut by a hole (:data:`CLICKABLE_SAMPLES`)."""
     rows = ["label,x,y,z"]
     for m, label in enumerate(placement.labels):
-        if reference["visible_mask"][m]:
+        if reference["clickable"][m]:
             x, y, z = reference["clicked"][m]
             rows.append(f"{label},{x:.6f},{y:.6f},{z:.6f}")
     write_text_atomically(path, "\n".join(rows) + "\n")
