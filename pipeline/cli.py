@@ -145,7 +145,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     import json
 
     from pipeline.asset import open_asset, write_text_atomically
-    from pipeline.evaluate import evaluate
+    from pipeline.evaluate import evaluate, metrics_table
     from pipeline.session import load_session
 
     layout, session_dir = open_asset(args.asset)
@@ -156,30 +156,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         write_text_atomically(args.json, json.dumps(result, indent=2, sort_keys=True) + "\n")
     console.print(metrics_table(result))
     return 0
-
-
-def metrics_table(result: dict) -> Table:
-    """The headline figures of ``posable evaluate`` as a table."""
-    table = Table(title="evaluation against the virtual session's truth")
-    table.add_column("figure")
-    table.add_column("value", justify="right")
-    rows = []
-    if m := result.get("markers"):
-        rows += [("markers recall", f"{m['recall']:.4f}"), ("markers precision", f"{m['precision']:.4f}"),
-                 ("marker position error mean / p95 (mm)",
-                  f"{m['position_error_mm']['mean']:.2f} / {m['position_error_mm']['p95']:.2f}"),
-                 ("label accuracy", f"{m['label_accuracy']:.4f}"),
-                 ("labelled / doubtful / unlabelled dots", f"{m['labelled']} / {m['doubtful']} / {m['unlabelled']}")]
-    if s := result.get("solve"):
-        rows += [("solve residual RMS (mm)", f"{s['residual_rms_mm']:.2f}"),
-                 ("bone length error mean / max (mm)",
-                  f"{s['bone_length_error_mm']['mean']:.2f} / {s['bone_length_error_mm']['max']:.2f}"),
-                 ("bone length error max (%)", f"{s['bone_length_error_pct']['max']:.2f}"),
-                 ("held-out IK marker RMS (mm)", f"{s['heldout_ik_rms_mm']:.2f}"),
-                 ("solve seconds", f"{s['seconds']:.1f} ({s['method']})")]
-    for name, value in rows:
-        table.add_row(name, value)
-    return table
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

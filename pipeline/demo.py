@@ -6,15 +6,21 @@ exists so far) and ``pictures/``. Each step prints what it did; the end prints t
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
+from pipeline.asset import open_asset, write_text_atomically
 from pipeline.build import build
+from pipeline.cage_pictures import cage_picture
+from pipeline.evaluate import evaluate, metrics_table
 from pipeline.executor import make_executor
+from pipeline.formats.images import write_png
 from pipeline.pictures import session_pictures
+from pipeline.session import load_session
 from pipeline.synth.session import synthesize
 
 
@@ -41,10 +47,22 @@ def run_demo(out: Path, workers: int | str | None = "auto", console: Console | N
         timings.add_row(report.stage, report.summary, f"{report.seconds:.1f}")
 
     step = time.perf_counter()
+    console.rule("[bold]evaluate against the truth")
+    layout, _ = open_asset(asset)
+    metrics = evaluate(layout, load_session(session), session / "truth")
+    write_text_atomically(out / "metrics.json", json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    timings.add_row("evaluate", "metrics.json", f"{time.perf_counter() - step:.1f}")
+
+    step = time.perf_counter()
     console.rule("[bold]pictures")
     written = session_pictures(session, pictures)
+    if layout.cage_layer.is_file():
+        write_png(pictures / "cage.png", cage_picture(asset, "reference", "front", 900))
+        written.append(pictures / "cage.png")
     timings.add_row("pictures", ", ".join(p.name for p in written), f"{time.perf_counter() - step:.1f}")
 
     console.print(timings)
-    console.print(f"session:  {session}\nasset:    {asset}\npictures: {pictures}")
-    return {"session": session, "asset": asset, "pictures": pictures}
+    console.print(metrics_table(metrics))
+    console.print(f"session:  {session}\nasset:    {asset}\nmetrics:  {out / 'metrics.json'}\n"
+                  f"pictures: {pictures}")
+    return {"session": session, "asset": asset, "pictures": pictures, "metrics": out / "metrics.json"}

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rich.table import Table
 from scipy.spatial import cKDTree
 
 from pipeline.asset import AssetLayout
@@ -167,3 +168,27 @@ def evaluate(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str
         if needs[name].is_file():
             out[name] = section(layout, session, truth_dir)
     return out
+
+
+def metrics_table(result: dict[str, Any]) -> Table:
+    """The headline figures of ``posable evaluate`` as a table."""
+    table = Table(title="evaluation against the virtual session's truth")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    rows = []
+    if m := result.get("markers"):
+        rows += [("markers recall", f"{m['recall']:.4f}"), ("markers precision", f"{m['precision']:.4f}"),
+                 ("marker position error mean / p95 (mm)",
+                  f"{m['position_error_mm']['mean']:.2f} / {m['position_error_mm']['p95']:.2f}"),
+                 ("label accuracy", f"{m['label_accuracy']:.4f}"),
+                 ("labelled / doubtful / unlabelled dots", f"{m['labelled']} / {m['doubtful']} / {m['unlabelled']}")]
+    if s := result.get("solve"):
+        rows += [("solve residual RMS (mm)", f"{s['residual_rms_mm']:.2f}"),
+                 ("bone length error mean / max (mm)",
+                  f"{s['bone_length_error_mm']['mean']:.2f} / {s['bone_length_error_mm']['max']:.2f}"),
+                 ("bone length error max (%)", f"{s['bone_length_error_pct']['max']:.2f}"),
+                 ("held-out IK marker RMS (mm)", f"{s['heldout_ik_rms_mm']:.2f}"),
+                 ("solve seconds", f"{s['seconds']:.1f} ({s['method']})")]
+    for name, value in rows:
+        table.add_row(name, value)
+    return table
