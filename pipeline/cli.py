@@ -51,6 +51,16 @@ def cmd_synth(args: argparse.Namespace) -> int:
 def cmd_render(args: argparse.Namespace) -> int:
     from pipeline.pictures import render_request
 
+    if args.cage:
+        from pipeline.cage_pictures import cage_picture
+        from pipeline.errors import InputError
+        from pipeline.formats.images import write_png
+
+        if not args.scan:
+            raise InputError("--cage", "name the scan to draw the cage over with --scan NAME")
+        write_png(Path(args.out), cage_picture(Path(args.source), args.scan, args.view, args.width))
+        console.print(f"wrote {args.out}")
+        return 0
     written = render_request(Path(args.source), Path(args.out), scan=args.scan, truth=args.truth,
                              view=args.view, width=args.width, markers=not args.no_markers)
     console.print(f"wrote {written}")
@@ -233,6 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--view", default="front", help="front, back, left, right or three-quarter")
     p.add_argument("--width", type=int, default=800, help="image width in pixels")
     p.add_argument("--no-markers", action="store_true", help="do not draw the true marker positions")
+    p.add_argument("--cage", action="store_true",
+                   help="SOURCE is an asset: draw the scan --scan with the posed cage and its limit surface (Fig. 3)")
     p.add_argument("--out", required=True, metavar="PNG")
 
     p = add("demo", cmd_demo, "The newcomer's first run: a quick virtual session through every stage there is.")

@@ -423,3 +423,17 @@ def test_cage_picture(built, tmp_path):
     assert (np.abs(left.astype(int) - (236, 236, 236)).sum(axis=2) > 0).mean() > 0.1  # the scan is drawn
     write_png(tmp_path / "cage.png", image)
     assert DATASET_COLOURS.keys() == {"arm", "shoulder", "torso"}
+
+
+def test_cli_renders_the_cage_over_a_scan(built, tmp_path):
+    import subprocess
+    import sys
+
+    import OpenImageIO as oiio
+
+    out = tmp_path / "cage.png"
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "render", str(built / "asset"), "--cage", "--scan",
+                           "reference", "--width", "400", "--out", str(out)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    image = oiio.ImageBuf(str(out)).get_pixels(oiio.UINT8)
+    assert image.shape[1] == 400 and image.std() > 10  # a picture, not a blank canvas
