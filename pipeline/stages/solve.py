@@ -85,7 +85,9 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
 
     obs, unused = observations(context)
     spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(obs.labels, obs.joints, strict=True)))
-    result = solve(spec, obs, method=config.method, robust=config.robust, underdetermined="lock")
+    # "allow": a joint with too few markers in a scan is still solved (damped toward its rigid fit);
+    # locking it at zero breaks scans where it is bent but nearly hidden (a bent elbow, the hand).
+    result = solve(spec, obs, method=config.method, robust=config.robust, underdetermined="allow")
 
     graph = load_joint_graph(SKELETON_TEMPLATE)
     names = [j.name for j in graph]
