@@ -29,6 +29,26 @@ def machine() -> dict:
             "processor": platform.processor() or platform.machine()}
 
 
+def nested(flat: dict) -> dict:
+    """``{"solve.lm.seconds": 1}`` -> ``{"solve": {"lm": {"seconds": 1}}}`` (dotted keys become the stable paths)."""
+    out: dict = {}
+    for key, value in flat.items():
+        parts = key.split(".")
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = nested(value) if isinstance(value, dict) else value
+    return out
+
+
+def merge(results: dict, value: dict) -> None:
+    """Merge a benchmark's figures into ``results``; a section named again inside itself is unwrapped."""
+    for section, figures in nested(value).items():
+        if isinstance(figures, dict) and set(figures) == {section}:
+            figures = figures[section]
+        results[section] = figures
+
+
 def main(names: list[str]) -> int:
     work = Path(tempfile.mkdtemp(prefix="posable-bench-"))
     results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
@@ -51,7 +71,8 @@ def main(names: list[str]) -> int:
             traceback.print_exc()
             continue
         print(f"{name}: {time.perf_counter() - started:.0f} s")
-        results.update(value if name == "bench_scans" else {name.removeprefix("bench_"): value})
+        section = name.removeprefix("bench_")
+        merge(results, value if name == "bench_scans" else {section: value})
         RESULTS.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
     print(json.dumps(results, indent=2, sort_keys=True))
     return 0
