@@ -166,6 +166,17 @@ def read_layer_stamp(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     return dict(stamp) if stamp else None
 
 
+def layer_identity(path: str | os.PathLike[str]) -> str:
+    """What a downstream stage records as this posable layer's content: its provenance digest.
+
+    A layer's bytes also hold measurements that differ between identical runs (the solve's wall
+    time); its stamp digest names what it was made from, so downstream stamps do not change when
+    only such a measurement did. Layers without a stamp fall back to their file digest.
+    """
+    stamp = read_layer_stamp(path)
+    return stamp["digest"] if stamp and "digest" in stamp else file_digest(path)
+
+
 def layer_is_current(path: str | os.PathLike[str], provenance: Provenance) -> bool:
     """True when ``path`` exists and carries exactly this provenance (the stage may skip it)."""
     stamp = read_layer_stamp(path)

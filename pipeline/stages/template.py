@@ -14,7 +14,14 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.asset import AssetLayout, Provenance, file_digest, layer_is_current, save_stage_atomically
+from pipeline.asset import (
+    AssetLayout,
+    Provenance,
+    file_digest,
+    layer_identity,
+    layer_is_current,
+    save_stage_atomically,
+)
 from pipeline.build import StageContext, StageReport
 from pipeline.cage import CAGE_TEMPLATE, CageSpec, bind_rings, boundary_edges, load_cage
 from pipeline.errors import InputError
@@ -81,7 +88,7 @@ def fit_template(spec: CageSpec, joint_paths: list[str], bind: np.ndarray, scan_
 def _provenance(context: StageContext, config: TemplateConfig) -> Provenance:
     layout = context.layout
     reference = context.session.reference_scan
-    inputs = {"cage.toml": file_digest(CAGE_TEMPLATE), "rig/skeleton.usda": file_digest(layout.skeleton_layer),
+    inputs = {"cage.toml": file_digest(CAGE_TEMPLATE), "rig/skeleton.usda": layer_identity(layout.skeleton_layer),
               f"scans/{reference}.usdc": file_digest(layout.scan_layer(reference))}
     return Provenance(NAME, config.as_dict(), inputs)
 
