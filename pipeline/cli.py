@@ -124,6 +124,20 @@ def cmd_template(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_displace(args: argparse.Namespace) -> int:
+    from pipeline.stages.displace import read_examples
+
+    layout, _ = _run_one_stage(args, "displace")
+    table = Table(title="displacement examples")
+    for column in ("scan", "data set", "coverage", "level", "texture"):
+        table.add_column(column)
+    for example in read_examples(layout):
+        table.add_row(example["scan"], example["dataset"], f"{example['coverage']:.3f}", str(example["level"]),
+                      str(example["texture"]))
+    console.print(table)
+    return 0
+
+
 def cmd_solve(args: argparse.Namespace) -> int:
     from pipeline.asset import asset_lock, open_asset
     from pipeline.build import StageContext
@@ -217,6 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("ingest", cmd_ingest, "Run the ingest stage: the session's scans into USD (asset/scans/*.usdc)."),
         ("markers", cmd_markers, "Run the markers stage (find and label marker dots) and print a table per scan."),
         ("template", cmd_template, "Run the template stage: the skeleton-driven Catmull-Clark cage (section 4.1)."),
+        ("displace", cmd_displace, "Run the displace stage: per-scan displacement atlases (EXR) and examples.usda."),
     ):
         p = add(name, handler, text)
         p.add_argument("asset", metavar="ASSET", help="an asset folder made by 'posable build'")

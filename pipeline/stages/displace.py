@@ -1,0 +1,237 @@
+"""displace (paper §4.1-§4.3, Fig. 4): one displacement atlas per scan, and ``examples.usda`` listing them.
+
+Every scan of the session is an example, the reference included. For each, the cage of ``template/cage.usda``
+is posed with the scan's solved frames (``rig/skeleton.usda``, dual-quaternion skinning), its limit surface is
+evaluated at the level-``L`` vertices, and rays are cast along the limit normals to the scan's mesh
+(:func:`pipeline.core.displacement.cast_displacements`, rejecting hits farther than
+:func:`~pipeline.core.displacement.default_max_distance`). Holes are filled with the thin-plate fill of eq. 4
+(:class:`pipeline.core.thinplate.ThinPlate`, built once per cage topology and level, reused for every scan of
+a worker). The result is written to ``displacement/<scan>.exr`` (:func:`pipeline.formats.exr.write_atlas`;
+displacement = the filled field, coverage = 1 where measured, 0 where filled), and ``examples.usda`` gets one
+prim per example under ``/Examples`` with custom attributes ``posable:example:scan`` (token), ``:dataset``
+(token), ``:texture`` (asset, ``./displacement/<scan>.exr``), ``:coverage`` (float, the share of samples
+measured) and ``:level`` (int), stamped with the stage's provenance (no timestamps).
+
+A scan whose coverage falls below :attr:`DisplaceConfig.min_coverage` stops the stage with an InputError naming
+the scan and its coverage: the template does not match it (a bad solve or a wrong scan).
+
+Level: the atlas level the cage's ``st`` was authored for (``posable:cage:atlasLevel``, 5 as in the paper's
+66k-vertex surface), so textures and texture coordinates cannot disagree.
+
+Refitting the template to each scan before displacing (§4.2) is not done in this pass: displacements are taken
+from the posed template itself, which is why the default maximum distance is generous.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.asset import AssetLayout, Provenance, file_digest, layer_identity, layer_is_current, save_stage_atomically
+from pipeline.build import StageContext, StageReport
+from pipeline.errors import InputError
+from pipeline.executor import failures
+
+NAME = "displace"
+EXAMPLES_PRIM = "/Examples"
+
+
+@dataclass(frozen=True)
+class DisplaceConfig:
+    """The displace stage's options.
+
+    ``level``: subdivision level ``L`` of the samples; ``None`` (the default) takes the level of the atlas
+    the cage's ``st`` addresses (``posable:cage:atlasLevel``, 5 as in the paper), and any other value
+    must equal it, so the textures and the cage's texture coordinates always agree;
+    ``max_distance_fraction``: the farthest accepted hit, in mean control-edge lengths
+    (:func:`~pipeline.core.displacement.default_max_distance`); ``min_facing_cosine``: the scan must face the
+    template at least this much (:func:`~pipeline.core.displacement.cast_displacements`); ``ramp_rings``: the
+    thin-plate fill's ramp; ``min_coverage``: the least share of measured samples a scan may have.
+    """
+
+    level: int | None = None
+    max_distance_fraction: float = 0.5
+    min_facing_cosine: float = 0.0
+    ramp_rings: int = 3
+    min_coverage: float = 0.3
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"level": self.level, "max_distance_fraction": self.max_distance_fraction,
+                "min_facing_cosine": self.min_facing_cosine, "ramp_rings": self.ramp_rings,
+                "min_coverage": self.min_coverage}
+
+
+@dataclass(frozen=True)
+class DisplaceJob:
+    """One scan's work: the bind-pose cage and its skinning, the scan's frames, and where to read and write."""
+
+    scan: str
+    dataset: str
+    scan_layer: Path
+    texture: Path
+    points: np.ndarray
+    faces: np.ndarray
+    joint_indices: np.ndarray
+    joint_weights: np.ndarray
+    bind: np.ndarray
+    frames: np.ndarray
+    pose: dict[str, list[float]]
+    gutter: int
+    config: DisplaceConfig
+
+
+_TOPOLOGY: dict[tuple[Any, ...], tuple[Any, Any]] = {}
+"""Per worker process: (faces, n points, level, ramp) -> (Subdivision, ThinPlate), built once and reused."""
+
+
+def _topology(faces: np.ndarray, n_points: int, level: int, ramp_rings: int) -> tuple[Any, Any]:
+    from pipeline.core.subdivision import Subdivision
+    from pipeline.core.thinplate import ThinPlate
+
+    key = (faces.shape, faces.tobytes(), n_points, level, ramp_rings)
+    if key not in _TOPOLOGY:
+        subdivision = Subdivision(np.full(len(faces), 4), faces.ravel(), n_points)
+        faces_L = subdivision.faces(level)
+        _TOPOLOGY[key] = (subdivision, ThinPlate(faces_L, subdivision.vertex_count(level), ramp_rings))
+    return _TOPOLOGY[key]
+
+
+def displace_scan(job: DisplaceJob) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(filled (N_L,), measured (N_L,) bool, limit positions (N_L, 3), limit normals (N_L, 3))`` of one scan.
+
+    ``filled`` is finite everywhere (metres along the unit normal); ``measured`` marks the samples whose ray hit.
+    """
+    from pipeline.core.cage import posed_cage
+    from pipeline.core.displacement import cast_displacements, default_max_distance
+    from pipeline.usd.scans import read_scan_layer
+
+    cfg = job.config
+    subdivision, thinplate = _topology(job.faces, len(job.points), cfg.level, cfg.ramp_rings)
+    posed = posed_cage(job.points, job.joint_indices, job.joint_weights, job.bind, job.frames)
+    positions, normals, _ = subdivision.limit(posed, cfg.level)
+    vertices, triangles, _, _ = read_scan_layer(job.scan_layer)
+    limit = default_max_distance(subdivision, posed, cfg.level, cfg.max_distance_fraction)
+    d, _ = cast_displacements(positions, normals, vertices, triangles, limit, min_facing_cosine=cfg.min_facing_cosine)
+    measured = np.isfinite(d)
+    if not measured.any():
+        return np.zeros_like(d), measured, positions, normals
+    filled, _ = thinplate.fill(np.where(measured, d, np.nan))
+    bad = ~np.isfinite(filled)
+    if bad.any():  # only where the limit surface itself is degenerate; never reaches the texture
+        filled[bad] = 0.0
+    return filled, measured, positions, normals
+
+
+def _displace_one(job: DisplaceJob) -> dict[str, Any]:
+    from pipeline.formats.exr import AtlasMeta, write_atlas
+
+    started = time.perf_counter()
+    filled, measured, _, _ = displace_scan(job)
+    coverage = float(measured.mean())
+    if coverage < job.config.min_coverage:
+        raise InputError(job.scan_layer, f"scan '{job.scan}': only {100 * coverage:.1f} % of the template's samples "
+                                         f"hit the scan (coverage {coverage:.3f} < {job.config.min_coverage}); "
+                                         "check the solve and the template")
+    subdivision, _ = _topology(job.faces, len(job.points), job.config.level, job.config.ramp_rings)
+    grids = subdivision.face_grids(job.config.level)
+    meta = AtlasMeta(job.scan, job.config.level, job.pose, job.gutter)
+    write_atlas(job.texture, filled[grids], measured[grids].astype(np.float32), meta)
+    d_mm = np.abs(filled[measured]) * 1000.0
+    return {"scan": job.scan, "dataset": job.dataset, "coverage": coverage,
+            "meanAbsDisplacementMm": float(d_mm.mean()) if len(d_mm) else 0.0,
+            "seconds": time.perf_counter() - started}
+
+
+def _provenance(context: StageContext, config: DisplaceConfig) -> Provenance:
+    layout = context.layout
+    inputs = {"template/cage.usda": layer_identity(layout.cage_layer),
+              "rig/skeleton.usda": layer_identity(layout.skeleton_layer)}
+    for scan in context.session.scans:
+        inputs[f"scans/{scan.name}.usdc"] = file_digest(layout.scan_layer(scan.name))
+    return Provenance(NAME, config.as_dict(), inputs)
+
+
+def _examples_stage(results: list[dict[str, Any]], level: int) -> Any:
+    from pxr import Sdf, Tf, Usd, UsdGeom
+
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    root = UsdGeom.Scope.Define(stage, EXAMPLES_PRIM).GetPrim()
+    stage.SetDefaultPrim(root)
+    for r in results:
+        prim = UsdGeom.Scope.Define(stage, root.GetPath().AppendChild(Tf.MakeValidIdentifier(r["scan"]))).GetPrim()
+        values = (("scan", Sdf.ValueTypeNames.Token, r["scan"]),
+                  ("dataset", Sdf.ValueTypeNames.Token, r["dataset"]),
+                  ("texture", Sdf.ValueTypeNames.Asset, Sdf.AssetPath(f"./displacement/{r['scan']}.exr")),
+                  ("coverage", Sdf.ValueTypeNames.Float, round(r["coverage"], 6)),
+                  ("level", Sdf.ValueTypeNames.Int, int(level)))
+        for name, kind, value in values:
+            prim.CreateAttribute(f"posable:example:{name}", kind, custom=True).Set(value)
+    return stage
+
+
+def run(context: StageContext, config: DisplaceConfig | None = None) -> StageReport:
+    from pipeline.usd.cage import read_cage
+    from pipeline.usd.skeleton import read_skeleton
+
+    config = config or DisplaceConfig()
+    layout = context.layout
+    if not layout.cage_layer.is_file():
+        raise InputError(layout.cage_layer, "missing: run the template stage first")
+    if not layout.skeleton_layer.is_file():
+        raise InputError(layout.skeleton_layer, "missing: run the solve stage first")
+    for scan in context.session.scans:
+        if not layout.scan_layer(scan.name).is_file():
+            raise InputError(layout.scan_layer(scan.name), "missing: run the ingest stage first")
+    cage = read_cage(layout.cage_layer)
+    if config.level is not None and config.level != cage.atlas_level:
+        raise InputError(layout.cage_layer, f"the cage's st addresses a level-{cage.atlas_level} atlas; "
+                                            f"displacements at level {config.level} would not line up")
+    config = replace(config, level=cage.atlas_level)
+    prov = _provenance(context, config)
+    textures = [layout.displacement_texture(scan.name) for scan in context.session.scans]
+    if layer_is_current(layout.examples_layer, prov) and all(t.is_file() for t in textures):
+        return StageReport(NAME, "skipped", "examples.usda and displacement/ up to date")
+
+    rig = read_skeleton(layout.skeleton_layer)
+    jobs = []
+    for scan, texture in zip(context.session.scans, textures, strict=True):
+        if scan.name not in rig["scans"]:
+            raise InputError(layout.skeleton_layer, f"no solved pose for scan '{scan.name}': rerun the solve stage")
+        solved = rig["scans"][scan.name]
+        pose = {path: [round(float(x), 9) for x in q] for path, q in zip(rig["joint_paths"], solved["rotations"],
+                                                                         strict=True)}
+        jobs.append(DisplaceJob(scan.name, scan.dataset, layout.scan_layer(scan.name), texture, cage.points,
+                                cage.faces, cage.joint_indices, cage.joint_weights, cage.bind, solved["frames"],
+                                pose, cage.atlas_gutter, config))
+    outcomes = context.executor.map(_displace_one, jobs, label=f"displace {len(jobs)} scans")
+    if errors := failures(outcomes):
+        more = f" ({len(errors) - 1} more scans failed)" if len(errors) > 1 else ""
+        raise InputError(errors[0].where, errors[0].what + more)
+    results = [o.value for o in outcomes]
+    save_stage_atomically(_examples_stage(results, config.level), layout.examples_layer, prov)
+    details = {r["scan"]: {"coverage": round(r["coverage"], 4), "seconds": round(r["seconds"], 2),
+                           "meanAbsDisplacementMm": round(r["meanAbsDisplacementMm"], 3)} for r in results}
+    lowest = min(results, key=lambda r: r["coverage"])
+    return StageReport(NAME, "ran", f"{len(results)} displacement atlases at level {config.level}; lowest coverage "
+                                    f"{100 * lowest['coverage']:.1f} % ({lowest['scan']})", details=details)
+
+
+def read_examples(layout: AssetLayout) -> list[dict[str, Any]]:
+    """The examples listed in ``examples.usda``: scan, dataset, texture (as authored), coverage, level."""
+    from pxr import Usd
+
+    if not layout.examples_layer.is_file():
+        raise InputError(layout.examples_layer, "missing: run the displace stage first")
+    stage = Usd.Stage.Open(str(layout.examples_layer))
+    out = []
+    for prim in stage.GetPrimAtPath(EXAMPLES_PRIM).GetChildren():
+        def get(name: str, prim: Any = prim) -> Any:
+            return prim.GetAttribute(f"posable:example:{name}").Get()
+        out.append({"scan": str(get("scan")), "dataset": str(get("dataset")), "texture": get("texture").path,
+                    "coverage": float(get("coverage")), "level": int(get("level"))})
+    return out
