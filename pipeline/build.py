@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import importlib
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from pipeline.asset import AssetLayout, asset_lock, init_asset
 from pipeline.executor import Executor, make_executor
@@ -41,19 +43,24 @@ class StageReport:
     details: dict | None = None
 
 
-def run_stage(name: str, context: StageContext) -> StageReport:
-    """Run one stage by name and time it."""
+def run_stage(name: str, context: StageContext, config: Any = None) -> StageReport:
+    """Run one stage by name (with its own config object, or its defaults) and time it."""
     module = importlib.import_module(f"pipeline.stages.{name}")
     started = time.perf_counter()
-    report: StageReport = module.run(context)
+    report: StageReport = module.run(context) if config is None else module.run(context, config)
     return StageReport(report.stage, report.status, report.summary, time.perf_counter() - started, report.details)
 
 
 def build(session_dir: Path, asset_dir: Path, workers: int | str | None = 1, wait: bool = False,
-          stages: tuple[str, ...] = STAGE_MODULES) -> list[StageReport]:
-    """Validate the session, bind the asset folder to it, and run ``stages`` under the asset lock."""
+          stages: tuple[str, ...] = STAGE_MODULES, configs: Mapping[str, Any] | None = None) -> list[StageReport]:
+    """Validate the session, bind the asset folder to it, and run ``stages`` under the asset lock.
+
+    ``configs`` maps a stage name to its config object (e.g. ``{"solve": SolveConfig(method="lbfgsb")}``);
+    stages not named use their defaults.
+    """
     session = load_session(session_dir)
     layout = init_asset(asset_dir, session.root)
     context = StageContext(layout, session, make_executor(workers))
+    configs = configs or {}
     with asset_lock(layout, wait=wait):
-        return [run_stage(name, context) for name in stages]
+        return [run_stage(name, context, configs.get(name)) for name in stages]

@@ -76,12 +76,13 @@ def cmd_build(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_one_stage(args: argparse.Namespace, stage: str):
+def _run_one_stage(args: argparse.Namespace, stage: str, config=None):
     from pipeline.asset import open_asset
     from pipeline.build import build
 
     layout, session_dir = open_asset(args.asset)
-    (report,) = build(session_dir, layout.root, workers=args.workers, wait=args.wait, stages=(stage,))
+    (report,) = build(session_dir, layout.root, workers=getattr(args, "workers", 1), wait=args.wait,
+                      stages=(stage,), configs={stage: config} if config is not None else None)
     console.print(f"{report.stage} {report.status}: {report.summary} ({report.seconds:.1f} s)")
     return layout, session_dir
 
@@ -139,19 +140,10 @@ def cmd_displace(args: argparse.Namespace) -> int:
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
-    from pipeline.asset import asset_lock, open_asset
-    from pipeline.build import StageContext
-    from pipeline.executor import make_executor
-    from pipeline.session import load_session
     from pipeline.stages import solve
     from pipeline.usd.skeleton import read_skeleton
 
-    layout, session_dir = open_asset(args.asset)
-    session = load_session(session_dir)
-    with asset_lock(layout, wait=args.wait):
-        report = solve.run(StageContext(layout, session, make_executor(1)),
-                           solve.SolveConfig(method=args.method, robust=args.robust))
-    console.print(f"solve {report.status}: {report.summary}")
+    layout, _ = _run_one_stage(args, "solve", solve.SolveConfig(method=args.method, robust=args.robust))
     rig = read_skeleton(layout.skeleton_layer)["report"]
     table = Table(title=f"solve ({rig.get('method')}, robust {rig.get('robust')})")
     for column in ("scan", "residual RMS (mm)"):

@@ -215,16 +215,13 @@ def _confidence(reference, marker_colour, marker_segment, usable, rotations, tra
 
 @dataclass(frozen=True)
 class ScanLabels:
-    """What :func:`label_dots` made of one scan, as :func:`label_unreferenced` needs it."""
+    """One scan as :func:`label_unreferenced` needs it: its dots ``(D, 3)``, their colours ``(D,)``,
+    the markers it carries ``painted (M,)``, and what :func:`label_dots` made of them."""
 
     dots: NDArray[np.float64]
     dot_colour: NDArray[np.int64]
-    marker: NDArray[np.int64]
-    doubtful: NDArray[np.bool_]
-    rotations: NDArray[np.float64]
-    translations: NDArray[np.float64]
-    inliers: NDArray[np.int64]
     painted: NDArray[np.bool_]
+    result: Labelling
 
 
 NEIGHBOUR = 0.10
@@ -247,21 +244,21 @@ def label_unreferenced(reference: NDArray[np.float64], marker_colour: NDArray[np
     unknown = ~np.isfinite(reference).all(axis=1)
     records = []  # (scan, dot, segment, colour, position in the reference pose)
     for s, scan in enumerate(scans):
-        known = np.flatnonzero((scan.marker >= 0) & ~scan.doubtful)
+        known = np.flatnonzero((scan.result.marker >= 0) & ~scan.result.doubtful)
         if not len(known):
             continue
-        for d in np.flatnonzero(scan.marker < 0):
+        for d in np.flatnonzero(scan.result.marker < 0):
             gaps = np.linalg.norm(scan.dots[known] - scan.dots[d], axis=1)
             nearest = int(np.argmin(gaps))
-            g = int(marker_segment[scan.marker[known[nearest]]])
-            if gaps[nearest] > NEIGHBOUR or scan.inliers[g] < 3:
+            g = int(marker_segment[scan.result.marker[known[nearest]]])
+            if gaps[nearest] > NEIGHBOUR or scan.result.inliers[g] < 3:
                 continue
-            back = scan.rotations[g].T @ (scan.dots[d] - scan.translations[g])
+            back = scan.result.rotations[g].T @ (scan.dots[d] - scan.result.translations[g])
             records.append((s, int(d), g, int(scan.dot_colour[d]), back))
     neighbours = {g: [int(p) for p in (segment_parent[g],) if p >= 0]
                   + [int(c) for c in np.flatnonzero(segment_parent == g)] for g in range(len(segment_parent))}
 
-    out = [scan.marker.copy() for scan in scans]
+    out = [scan.result.marker.copy() for scan in scans]
     keys = sorted({(r[2], r[3]) for r in records})
     for g, c in keys:
         group = [r for r in records if r[2] == g and r[3] == c]
@@ -293,9 +290,9 @@ def _possibly_consistent(track: list, scans: list[ScanLabels], segment: int, gat
     points = []
     for s, d, *_ in track:
         scan = scans[s]
-        if scan.inliers[segment] < MIN_SUPPORT:
+        if scan.result.inliers[segment] < MIN_SUPPORT:
             return True
-        points.append(scan.rotations[segment].T @ (scan.dots[d] - scan.translations[segment]))
+        points.append(scan.result.rotations[segment].T @ (scan.dots[d] - scan.result.translations[segment]))
     points = np.array(points)
     return bool(np.linalg.norm(points - points.mean(axis=0), axis=1).max() < gate)
 

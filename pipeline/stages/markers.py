@@ -136,8 +136,7 @@ def _detect(job: MarkersJob) -> Found:
     painted = model.painted(job.scan.dataset)
     result = label_dots(job.reference, model.colour, model.segment, model.segment_parent, painted,
                         dots.positions, dots.colour, rng)
-    labels = ScanLabels(dots.positions, dots.colour, result.marker, result.doubtful, result.rotations,
-                        result.translations, result.inliers, painted)
+    labels = ScanLabels(dots.positions, dots.colour, painted, result)
     return Found(job.scan, dots, labels)
 
 
@@ -197,15 +196,17 @@ def run(context: StageContext) -> StageReport:
     if all(layer_is_current(layout.markers_layer(s.name), prov) for s in session.scans):
         return StageReport(NAME, "skipped", f"{len(session.scans)} scans up to date")
 
-    ref_dots = _find(layout.scan_layer(ref_spec.name), model)
-    reference = reference_positions(ref_dots, _hand_labels(session, ref_spec), model)
-    jobs = [MarkersJob(s, layout.scan_layer(s.name), model, None if s.name == ref_spec.name else reference)
-            for s in session.scans]
+    # The reference scan first (its hand labels are what every other scan is labelled from), once.
+    ref_found = _detect(MarkersJob(ref_spec, layout.scan_layer(ref_spec.name), model, None))
+    reference = reference_positions(ref_found.dots, _hand_labels(session, ref_spec), model)
+    others = [s for s in session.scans if s.name != ref_spec.name]
+    jobs = [MarkersJob(s, layout.scan_layer(s.name), model, reference) for s in others]
     outcomes = context.executor.map(_detect, jobs, label=f"markers on {len(jobs)} scans")
     if errors := failures(outcomes):
         more = f" ({len(errors) - 1} more scans failed)" if len(errors) > 1 else ""
         raise InputError(errors[0].where, errors[0].what + more)
-    found: list[Found] = [o.value for o in outcomes]
+    by_name = {ref_spec.name: ref_found, **{o.item.scan.name: o.value for o in outcomes}}
+    found: list[Found] = [by_name[s.name] for s in session.scans]
     labelled_scans = [f for f in found if f.labels is not None]
     relabelled = label_unreferenced(reference, model.colour, model.segment, model.segment_parent,
                                     [f.labels for f in labelled_scans])
@@ -218,7 +219,7 @@ def run(context: StageContext) -> StageReport:
         marker, doubtful = np.full(n, -1), np.zeros(n, dtype=bool)
         confidence, source = f.dots.confidence.copy(), np.array(["auto"] * n, dtype=object)
         if f.labels is not None:
-            marker, doubtful = new_marker[f.scan.name].copy(), f.labels.doubtful.copy()
+            marker, doubtful = new_marker[f.scan.name].copy(), f.labels.result.doubtful.copy()
         hand = _hand_labels(session, f.scan)
         clicks: dict[int, np.ndarray] = {}
         if hand:  # a person's labels win: they replace whatever the labeller said

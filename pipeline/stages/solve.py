@@ -17,7 +17,7 @@ from pipeline.asset import Provenance, file_digest, layer_is_current, save_stage
 from pipeline.build import StageContext, StageReport
 from pipeline.errors import InputError
 from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
-from pipeline.templates import joint_path, load_joint_graph
+from pipeline.templates import joint_path
 
 NAME = "solve"
 
@@ -89,11 +89,8 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
     # locking it at zero breaks scans where it is bent but nearly hidden (a bent elbow, the hand).
     result = solve(spec, obs, method=config.method, robust=config.robust, underdetermined="allow")
 
-    graph = load_joint_graph(SKELETON_TEMPLATE)
-    names = [j.name for j in graph]
-    if tuple(names) != tuple(result.joints):
-        raise InputError(SKELETON_TEMPLATE, "the solver's joint order differs from the template's")
-    parents = [names.index(j.parent) if j.parent else -1 for j in graph]
+    names = list(spec.names)  # the solver's joint order: the template's, parents first
+    parents = [names.index(j.parent) if j.parent else -1 for j in spec.joints]
     report = {
         "method": result.method, "robust": result.robust or "none", "rms_mm": float(result.rms * 1000),
         "iterations": int(result.iterations), "seconds": float(result.seconds), "converged": bool(result.converged),
@@ -105,7 +102,7 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
         "unused_markers": list(unused),
     }
     stage = skeleton_stage(
-        [joint_path(graph, n) for n in names], parents, result.scans, obs.reference, result.frames,
+        [joint_path(spec.joints, n) for n in names], parents, result.scans, obs.reference, result.frames,
         result.kinematics.bone_translations, result.kinematics.axes, result.poses.base_translation,
         result.poses.rotations, result.poses.angles, result.local_markers.labels, result.local_markers.joints,
         result.local_markers.positions, report)
