@@ -153,7 +153,7 @@ def built(tmp_path_factory):
 
 def test_markers_against_truth(built):
     from pipeline.asset import open_asset
-    from pipeline.evaluate import markers_section
+    from pipeline.evaluate.markers import section as markers_section
     from pipeline.session import load_session
 
     layout, session_dir = open_asset(built / "asset")
