@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime
 import importlib
+import inspect
 import json
 import os
 import platform
@@ -21,7 +22,9 @@ from pathlib import Path
 from pipeline import __version__
 
 RESULTS = Path(__file__).resolve().parent / "results.json"
-BENCHMARKS = ("bench_scans", "bench_subdivision", "bench_solve", "bench_posespace_weights")
+BENCHMARKS = ("bench_scans", "bench_subdivision", "bench_solve", "bench_displace", "bench_posespace_weights",
+              "bench_posespace")
+"""In order: ``bench_scans`` makes the paper session in the work folder that later benchmarks build on."""
 
 
 def machine() -> dict:
@@ -63,8 +66,8 @@ def main(names: list[str]) -> int:
         try:
             if name == "bench_solve":  # on the paper session bench_scans made; L-BFGS-B cut off at 10 min
                 value = module.run(work / "paper", fd_seconds=120.0, lbfgsb_seconds=600.0)
-            elif name == "bench_scans":
-                value = module.run(work)
+            elif "work" in inspect.signature(module.run).parameters:  # builds on the work folder's sessions
+                value = module.run(work=work)
             else:
                 value = module.run()
         except Exception:  # one broken benchmark must not hide the others' figures
