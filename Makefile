@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test bench lint subject schemas clean
+.PHONY: install blender demo test bench lint subject schemas clean
 
 # The venv is (re)installed whenever pyproject.toml changes.
 $(STAMP): pyproject.toml
@@ -21,10 +21,19 @@ $(OSD_HEADER):
 	command -v apt-get >/dev/null && (apt-get update -qq && apt-get install -y -qq libosd-dev) \
 	  || echo "warning: could not install libosd-dev; the OpenSubdiv comparison tests will be skipped"
 
+# Blender as a Python module reads the composed asset in the DCC test; bpy pins its own numpy, so it gets its own venv.
+BLENDER_STAMP := .venv-blender/.installed
+$(BLENDER_STAMP):
+	test -x .venv-blender/bin/python || $(PYTHON) -m venv .venv-blender
+	.venv-blender/bin/pip install --quiet "bpy==5.0.1"
+	touch $(BLENDER_STAMP)
+
+blender: $(BLENDER_STAMP)
+
 demo: $(STAMP)
 	$(VENV)/bin/posable demo build/demo
 
-test: $(STAMP) $(OSD_HEADER)
+test: $(STAMP) $(OSD_HEADER) $(BLENDER_STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
