@@ -174,6 +174,27 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_validate(args: argparse.Namespace) -> int:
+    from pipeline.usd.validation import validate_asset
+
+    target = Path(args.asset)
+    if target.is_dir():
+        target = target / "asset.usda"
+    if not target.is_file():
+        raise InputError(target, "missing: run 'posable compose' first, or name a .usda/.usdc/.usdz file")
+    findings = validate_asset(target)
+    table = Table(title=f"validation of {target}")
+    for column in ("severity", "validator", "where", "message"):
+        table.add_column(column)
+    for f in findings:
+        table.add_row(f.severity, f.validator, f.where, f.message)
+    errors = sum(f.severity == "error" for f in findings)
+    if findings:
+        console.print(table)
+    console.print(f"{errors} errors, {len(findings) - errors} warnings or notes (usd-core's validators and posable's)")
+    return 1 if errors else 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline.demo import run_demo
 
@@ -253,6 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cage", action="store_true",
                    help="SOURCE is an asset: draw the scan --scan with the posed cage and its limit surface (Fig. 3)")
     p.add_argument("--out", required=True, metavar="PNG")
+
+    p = add("validate", cmd_validate, "Validate a composed asset with usd-core's validators and posable's own; "
+                                      "exit status 1 on any error.")
+    p.add_argument("asset", metavar="ASSET", help="an asset folder (its asset.usda) or a USD file")
 
     p = add("demo", cmd_demo, "The newcomer's first run: a quick virtual session through every stage there is.")
     p.add_argument("out", nargs="?", default="build/demo", metavar="OUT")
