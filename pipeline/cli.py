@@ -174,6 +174,36 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _edits(values: Sequence[str]) -> tuple[dict[str, float], float | None]:
+    """``--edit KEY=METRES`` values as bone edits, and ``girth=F`` as the girth factor."""
+    edits: dict[str, float] = {}
+    girth = None
+    for item in values:
+        key, sep, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = float("nan")
+        if not sep or number != number:
+            raise InputError(f"--edit {item}", "expected KEY=NUMBER, e.g. forearm_length=-0.06 or girth=1.2")
+        if key == "girth":
+            girth = number
+        else:
+            edits[key] = number
+    return edits, girth
+
+
+def cmd_compose(args: argparse.Namespace) -> int:
+    from pipeline.stages.compose import ComposeConfig, output_folder
+
+    edits, girth = _edits(args.edit)
+    config = ComposeConfig(method=args.method, k=args.k, selection=args.selection, edits=edits, girth=girth,
+                           edit_name=args.as_name, usdz=args.usdz)
+    layout, _ = _run_one_stage(args, "compose", config)
+    console.print(f"asset: {output_folder(layout, config) / 'asset.usda'}")
+    return 0
+
+
 def cmd_validate(args: argparse.Namespace) -> int:
     from pipeline.usd.validation import validate_asset
 
@@ -274,6 +304,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cage", action="store_true",
                    help="SOURCE is an asset: draw the scan --scan with the posed cage and its limit surface (Fig. 3)")
     p.add_argument("--out", required=True, metavar="PNG")
+
+    p = add("compose", cmd_compose, "Compose the delivered USD asset: pose variants baked by k-NN blending "
+                                    "(asset.usda, payload.usdc, poses/).")
+    p.add_argument("asset", metavar="ASSET")
+    p.add_argument("--method", choices=("knn", "nearest", "rbf", "static", "template"), default="knn",
+                   help="the pose-space model that bakes every variant (default knn, the paper's)")
+    p.add_argument("-k", type=int, default=8, help="neighbours of the k-NN weights (eq. 5; default 8)")
+    p.add_argument("--selection", default="reference", help="the pose variant the asset selects (default reference)")
+    p.add_argument("--edit", action="append", default=[], metavar="KEY=VALUE",
+                   help="an edited body (paper Fig. 8): BONE_length=METRES added (upper_arm, forearm, clavicle, "
+                        "hand, spine) or girth=FACTOR; repeatable; needs --as")
+    p.add_argument("--as", dest="as_name", metavar="NAME", help="write the edited body to ASSET/edits/NAME/")
+    p.add_argument("--usdz", action="store_true", help="also package the asset as a .usdz (variants kept)")
+    p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")
 
     p = add("validate", cmd_validate, "Validate a composed asset with usd-core's validators and posable's own; "
                                       "exit status 1 on any error.")

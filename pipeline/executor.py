@@ -45,7 +45,7 @@ class Executor(Protocol):
     def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str) -> list[Outcome[T, R]]: ...
 
 
-def _progress(label: str, total: int) -> Progress:
+def progress_bar(label: str, total: int) -> Progress:
     progress = Progress(
         TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         transient=False, disable=not os.isatty(2), refresh_per_second=4,
@@ -68,7 +68,7 @@ class SerialExecutor:
 
     def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str) -> list[Outcome[T, R]]:
         out = []
-        with _progress(label, len(items)) as progress:
+        with progress_bar(label, len(items)) as progress:
             for item in items:
                 out.append(_guarded(fn, item))
                 progress.advance(progress.task_ids[0])
@@ -90,7 +90,7 @@ class ProcessExecutor:
     def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str) -> list[Outcome[T, R]]:
         results: dict[int, Outcome[T, R]] = {}
         pool_args = {"max_workers": self.workers, "mp_context": _CONTEXT}
-        with _progress(label, len(items)) as progress, cf.ProcessPoolExecutor(**pool_args) as pool:
+        with progress_bar(label, len(items)) as progress, cf.ProcessPoolExecutor(**pool_args) as pool:
             futures = {pool.submit(_guarded, fn, item): i for i, item in enumerate(items)}
             for future in cf.as_completed(futures):
                 results[futures[future]] = future.result()  # internal errors propagate here

@@ -3,13 +3,14 @@
 Run with the Blender venv's Python (``make blender`` creates ``.venv-blender``; bpy pins its own numpy, so it
 cannot share posable's venv)::
 
-    .venv-blender/bin/python tools/blender_inspect.py ASSET.usda REPORT.json [--render PNG]
+    .venv-blender/bin/python tools/blender_inspect.py ASSET.usda REPORT.json [--variant POSE] [--render PNG]
 
 The report (JSON): ``armatures`` {name: [bone names]}, ``meshes`` {name: {vertices, modifiers, subdivision,
 armature, materials: [{name, displacement_images}], points_file}}; the render mesh's local vertex coordinates are
 written beside the report as ``<mesh>.npy`` (float32, USD's points before Blender's Y-up to Z-up object
 rotation) so the caller compares them with its own. ``--render PNG`` renders one frame with Cycles on the CPU.
-Blender reads the variant selection authored in the asset; this script never edits the asset.
+Blender reads the variant selection authored in the asset; ``--variant POSE`` selects another through a small
+layer beside the report that references the asset (the asset is never edited).
 """
 
 from __future__ import annotations
@@ -77,6 +78,12 @@ def _render(path: Path, target: bpy.types.Object) -> None:
 def main(argv: list[str]) -> int:
     asset, report_path = Path(argv[0]), Path(argv[1])
     render = Path(argv[argv.index("--render") + 1]) if "--render" in argv else None
+    if "--variant" in argv:
+        view = report_path.with_name("view.usda")
+        view.write_text(f'#usda 1.0\n(\n    defaultPrim = "Body"\n    metersPerUnit = 1\n    upAxis = "Y"\n)\n\n'
+                        f'def "Body" (\n    references = @{asset.resolve()}@\n'
+                        f'    variants = {{\n        string pose = "{argv[argv.index("--variant") + 1]}"\n    }}\n)\n{{\n}}\n')
+        asset = view
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.wm.usd_import(filepath=str(asset), import_subdivision=True, import_skeletons=True,
                           import_usd_preview=True, import_proxy=True, import_render=True, import_guide=False)
