@@ -6,6 +6,7 @@ Writes into ``SESSION/``::
     markerset.toml   label, colour and joint of every marker
     scans/*.ply      one binary PLY with vertex colours per scan (all four views)
     labels/reference.csv   the dots a person would click once, on the reference scan
+    motion/<take>.bvh, .trc  a few seconds of upper-body motion (:mod:`pipeline.synth.motion`)
     truth/           never read by the pipeline, only by ``posable evaluate`` (docs/file-formats.md)
 
 The same preset, seed and morph give the same bytes.
@@ -32,6 +33,7 @@ from pipeline.formats.ply import write_ply
 from pipeline.poses import POSE_PARAMETERS
 from pipeline.synth import posing
 from pipeline.synth.markerplan import MARKER_COLOURS, MarkerPlacement, place_markers
+from pipeline.synth.motion import write_take
 from pipeline.synth.poseplan import SESSION_POSES, PlannedScan, heldout_poses, scan_plan
 from pipeline.synth.scanner import ScannerConfig, scan
 from pipeline.synth.subject import Subject, load_subject
@@ -171,11 +173,13 @@ def synthesize(root: str | os.PathLike[str], preset: str = "quick", seed: int = 
     _write_reference_labels(out / "labels" / "reference.csv", placement, summaries[0])
     _write_session_toml(out / "session.toml", preset, seed, subject, spec, plan)
     _write_truth(out / "truth", preset, seed, subject, placement, plan, heldout, summaries[0]["joint_names"])
+    take = write_take(out, subject, placement, seed, summaries[0]["joint_names"])
     return {
         "root": str(out), "preset": preset, "scans": len(plan), "heldout": len(heldout),
         "points_per_scan": {s["name"]: s["points"] for s in summaries},
         "markers": len(placement.labels),
         "visible_markers": {s["name"]: (s["visible"], s["painted"]) for s in summaries},
+        "motion": take,
     }
 
 
