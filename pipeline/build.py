@@ -19,7 +19,7 @@ from pipeline.asset import AssetLayout, asset_lock, init_asset
 from pipeline.executor import Executor, make_executor
 from pipeline.session import Session, load_session
 
-STAGE_MODULES: tuple[str, ...] = ("ingest", "markers", "solve", "template", "displace")
+STAGE_MODULES: tuple[str, ...] = ("ingest", "markers", "solve", "template", "displace", "compose")
 """Stages in the order they run; later issues append theirs (markers, solve, template, ...)."""
 
 

@@ -297,6 +297,22 @@ def test_blend_on_a_closed_surface_three_sets():
     assert cap_border.any() and (b[2, cap_border] > 0.15).all()
 
 
+def test_boundary_distance_limit_stops_the_search_only_beyond_it():
+    """With ``limit``, distances up to it are the unlimited ones and those beyond are inf; the blend weights
+    (which search to twice the width) are unchanged."""
+    pos, quads = grid(100, 4, 0.01)
+    x = pos[:, 0]
+    member = np.stack([x <= 0.6 + 1e-9, x >= 0.4 - 1e-9])
+    full = boundary_distances(member, quads, pos)
+    cut = boundary_distances(member, quads, pos, limit=0.1)
+    near = full <= 0.1
+    np.testing.assert_array_equal(cut[near], full[near])
+    assert np.isinf(cut[member & ~near]).all() and (full[member & ~near] > 0.1).all()
+    np.testing.assert_array_equal(cut[~member], 0.0)
+    raw = np.where(member, cosine_blend(full, 0.2), 0.0)
+    np.testing.assert_allclose(blend_weights(member, quads, 0.2, pos), raw / raw.sum(0), atol=1e-15)
+
+
 def test_blend_abutting_sets_and_input_errors():
     pos, quads = grid(10, 2, 0.1)
     x = pos[:, 0]

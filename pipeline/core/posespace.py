@@ -432,7 +432,8 @@ def _membership(membership: ArrayLike) -> BoolArray:
     return m
 
 
-def boundary_distances(membership: ArrayLike, faces: ArrayLike, positions: ArrayLike | None = None) -> Array:
+def boundary_distances(membership: ArrayLike, faces: ArrayLike, positions: ArrayLike | None = None,
+                       limit: float = np.inf) -> Array:
     """Distance ``b (D, N)`` of each sample from the boundary of each data set's region, for eq. 6.
 
     ``membership (D, N)`` bool: sample ``v`` lies in data set ``d``'s region (its patches, including their
@@ -444,7 +445,8 @@ def boundary_distances(membership: ArrayLike, faces: ArrayLike, positions: Array
     region ``d`` are its samples with a neighbour outside it that another data set covers: the region ramps down
     only where another set takes over, not at an uncovered border. ``b[d, v]`` is the graph distance from ``v``
     to that boundary along paths inside the region (an approximation of the geodesic on the surface), ``inf``
-    in a region with no such boundary, and 0 outside the region.
+    in a region with no such boundary, and 0 outside the region. ``limit``: distances beyond it are not
+    searched and come back as ``inf`` (what eq. 6 needs is within the overlap width; this bounds the work).
     """
     m = _membership(membership)
     n = m.shape[1]
@@ -466,7 +468,7 @@ def boundary_distances(membership: ArrayLike, faces: ArrayLike, positions: Array
             continue
         keep = inside[graph.row] & inside[graph.col]
         sub = sp.csr_matrix((graph.data[keep], (graph.row[keep], graph.col[keep])), shape=(n, n))
-        dist = dijkstra(sub, directed=False, indices=seeds, min_only=True)
+        dist = dijkstra(sub, directed=False, indices=seeds, min_only=True, limit=limit)
         out[d, inside] = dist[inside]
     return out
 
@@ -485,7 +487,8 @@ def blend_weights(membership: ArrayLike, faces: ArrayLike, width: float, positio
     share equally (a step: there is no overlap to blend across). Uncovered samples get 0 for every set.
     """
     m = _membership(membership)
-    raw = np.where(m, cosine_blend(boundary_distances(m, faces, positions), width), 0.0)
+    # Beyond the width eq. 6 is 1 whatever the distance: the search stops there (a bound above width).
+    raw = np.where(m, cosine_blend(boundary_distances(m, faces, positions, limit=2.0 * width), width), 0.0)
     total = raw.sum(axis=0)
     abutting = (total == 0.0) & m.any(axis=0)
     raw[:, abutting] = m[:, abutting]
