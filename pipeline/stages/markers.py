@@ -2,9 +2,14 @@
 
 The reference scan's dots are labelled from the hand labels a person clicked once
 (``labels/<reference>.csv``); every other scan is labelled by :mod:`pipeline.core.labelling`
-from those reference positions, without a person. A person can correct any scan by giving it a
-``labels`` file in ``session.toml``; those labels win. Each scan's markers go to
-``scans/<scan>.markers.usda`` (which sublayers the scan), as ``PosableMarker`` prims.
+from those reference positions, without a person. Then the session labels itself further, in
+rounds: where each segment hinges on its parent is estimated from the scans that verify both
+(:func:`~pipeline.core.labelling.estimate_joints`), markers the reference scan did not see get
+reference positions from the scans whose labels name them
+(:func:`~pipeline.core.labelling.learn_reference`), and every scan is labelled again with both.
+A person can correct any scan by giving it a ``labels`` file in ``session.toml``; those labels
+win. Each scan's markers go to ``scans/<scan>.markers.usda`` (which sublayers the scan), as
+``PosableMarker`` prims.
 """
 
 from __future__ import annotations
@@ -18,7 +23,13 @@ import numpy as np
 from pipeline import __version__
 from pipeline.asset import Provenance, file_digest, layer_is_current, save_stage_atomically
 from pipeline.build import StageContext, StageReport
-from pipeline.core.labelling import ScanLabels, label_dots, label_unreferenced
+from pipeline.core.labelling import (
+    ScanLabels,
+    estimate_joints,
+    label_dots,
+    label_unreferenced,
+    learn_reference,
+)
 from pipeline.core.markerfind import Dots, find_dots
 from pipeline.errors import InputError
 from pipeline.executor import failures
@@ -28,6 +39,9 @@ from pipeline.templates import load_joint_graph
 NAME = "markers"
 HAND_LABEL_RADII = 2.0
 """A hand label names the dot of its colour within this many dot radii of the click."""
+LEARN_ROUNDS = 3
+"""Most rounds of relabelling every scan with the joints and the reference positions learned so far
+(each round after the first only where the one before learned a marker)."""
 
 
 @dataclass(frozen=True)
@@ -132,12 +146,52 @@ def _detect(job: MarkersJob) -> Found:
     dots = _find(job.scan_layer, model)
     if job.reference is None:
         return Found(job.scan, dots, None)
-    rng = np.random.default_rng(zlib.crc32(job.scan.name.encode()))
     painted = model.painted(job.scan.dataset)
     result = label_dots(job.reference, model.colour, model.segment, model.segment_parent, painted,
-                        dots.positions, dots.colour, rng)
+                        dots.positions, dots.colour, _rng(job.scan))
     labels = ScanLabels(dots.positions, dots.colour, painted, result)
     return Found(job.scan, dots, labels)
+
+
+@dataclass(frozen=True)
+class RelabelJob:
+    scan: ScanSpec
+    labels: ScanLabels  # its dots, their colours and painted markers (the earlier result is replaced)
+    model: MarkerModel
+    reference: np.ndarray  # (M, 3) metres, NaN where still unknown
+    joints: np.ndarray  # (G, 3) metres, NaN where unknown
+
+
+def _rng(scan: ScanSpec) -> np.random.Generator:
+    return np.random.default_rng(zlib.crc32(scan.name.encode()))
+
+
+def _relabel(job: RelabelJob) -> ScanLabels:
+    """Label one scan's dots again, from the learned reference positions and joints (executor work item)."""
+    model, labels = job.model, job.labels
+    result = label_dots(job.reference, model.colour, model.segment, model.segment_parent, labels.painted,
+                        labels.dots, labels.dot_colour, _rng(job.scan), joints=job.joints)
+    return ScanLabels(labels.dots, labels.dot_colour, labels.painted, result)
+
+
+def relabel_session(context: StageContext, model: MarkerModel, reference: np.ndarray, specs: list[ScanSpec],
+                    scans: list[ScanLabels]) -> tuple[list[ScanLabels], np.ndarray]:
+    """The session's labels after the learning rounds (:data:`LEARN_ROUNDS`), and the reference
+    positions they were labelled from (the reference scan's, plus those learned)."""
+    known = reference
+    for round_ in range(LEARN_ROUNDS):
+        joints = estimate_joints(known, model.segment, model.segment_parent, [s.result for s in scans])
+        named = label_unreferenced(known, model.colour, model.segment, model.segment_parent, scans)
+        learned = learn_reference(known, model.segment, scans, named)
+        if round_ and np.isfinite(learned).all(axis=1).sum() == np.isfinite(known).all(axis=1).sum():
+            break
+        known = learned
+        jobs = [RelabelJob(spec, s, model, known, joints) for spec, s in zip(specs, scans, strict=True)]
+        outcomes = context.executor.map(_relabel, jobs, label=f"labelling {len(jobs)} scans again")
+        if errors := failures(outcomes):
+            raise InputError(errors[0].where, errors[0].what)
+        scans = [o.value for o in outcomes]
+    return scans, known
 
 
 def _records(found: Found, marker: np.ndarray, doubtful: np.ndarray, confidence: np.ndarray, source: np.ndarray,
@@ -191,8 +245,9 @@ def run(context: StageContext) -> StageReport:
         inputs[f"scans/{scan.name}"] = file_digest(layout.scan_layer(scan.name))
         if scan.labels:
             inputs[f"labels/{scan.name}"] = file_digest(scan.labels)
-    prov = Provenance(NAME, {"reference": ref_spec.name, "datasets": {s.name: s.dataset for s in session.scans}},
-                      inputs)
+    # The learning rounds are part of the config: layers labelled without them are not up to date.
+    prov = Provenance(NAME, {"reference": ref_spec.name, "datasets": {s.name: s.dataset for s in session.scans},
+                             "learn_rounds": LEARN_ROUNDS}, inputs)
     if all(layer_is_current(layout.markers_layer(s.name), prov) for s in session.scans):
         return StageReport(NAME, "skipped", f"{len(session.scans)} scans up to date")
 
@@ -208,9 +263,11 @@ def run(context: StageContext) -> StageReport:
     by_name = {ref_spec.name: ref_found, **{o.item.scan.name: o.value for o in outcomes}}
     found: list[Found] = [by_name[s.name] for s in session.scans]
     labelled_scans = [f for f in found if f.labels is not None]
-    relabelled = label_unreferenced(reference, model.colour, model.segment, model.segment_parent,
-                                    [f.labels for f in labelled_scans])
-    new_marker = {f.scan.name: m for f, m in zip(labelled_scans, relabelled, strict=True)}
+    final, known = relabel_session(context, model, reference, [f.scan for f in labelled_scans],
+                                   [f.labels for f in labelled_scans])
+    relabelled = label_unreferenced(known, model.colour, model.segment, model.segment_parent, final)
+    new_marker = {f.scan.name: (m, s.result.doubtful) for f, m, s in zip(labelled_scans, relabelled, final,
+                                                                         strict=True)}
 
     rows = []
     palette = {name: tuple(int(c) for c in rgb) for name, rgb in zip(model.colour_names, model.palette, strict=True)}
@@ -219,7 +276,7 @@ def run(context: StageContext) -> StageReport:
         marker, doubtful = np.full(n, -1), np.zeros(n, dtype=bool)
         confidence, source = f.dots.confidence.copy(), np.array(["auto"] * n, dtype=object)
         if f.labels is not None:
-            marker, doubtful = new_marker[f.scan.name].copy(), f.labels.result.doubtful.copy()
+            marker, doubtful = (a.copy() for a in new_marker[f.scan.name])
         hand = _hand_labels(session, f.scan)
         clicks: dict[int, np.ndarray] = {}
         if hand:  # a person's labels win: they replace whatever the labeller said
