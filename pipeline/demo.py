@@ -15,6 +15,7 @@ from rich.table import Table
 
 from pipeline.asset import open_asset, write_text_atomically
 from pipeline.build import build
+from pipeline.body_pictures import body_pictures
 from pipeline.cage_pictures import cage_picture
 from pipeline.evaluate import evaluate, metrics_table
 from pipeline.executor import make_executor
@@ -59,10 +60,12 @@ def run_demo(out: Path, workers: int | str | None = "auto", console: Console | N
     if layout.cage_layer.is_file():
         write_png(pictures / "cage.png", cage_picture(asset, "reference", "front", 900))
         written.append(pictures / "cage.png")
+    if layout.examples_layer.is_file():
+        written += body_pictures(asset, pictures, session / "truth")
     timings.add_row("pictures", ", ".join(p.name for p in written), f"{time.perf_counter() - step:.1f}")
 
     console.print(timings)
     console.print(metrics_table(metrics))
-    console.print(f"session:  {session}\nasset:    {asset}\nmetrics:  {out / 'metrics.json'}\n"
+    console.print(f"session:  {session}\nasset:    {asset / 'asset.usda'}\nmetrics:  {out / 'metrics.json'}\n"
                   f"pictures: {pictures}")
     return {"session": session, "asset": asset, "pictures": pictures, "metrics": out / "metrics.json"}
