@@ -14,9 +14,10 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.asset import open_asset, write_text_atomically
-from pipeline.build import build
 from pipeline.body_pictures import body_pictures
+from pipeline.build import build
 from pipeline.cage_pictures import cage_picture
+from pipeline.displacement_pictures import displacement_pictures
 from pipeline.evaluate import evaluate, metrics_table
 from pipeline.executor import make_executor
 from pipeline.formats.images import write_png
@@ -61,6 +62,7 @@ def run_demo(out: Path, workers: int | str | None = "auto", console: Console | N
         write_png(pictures / "cage.png", cage_picture(asset, "reference", "front", 900))
         written.append(pictures / "cage.png")
     if layout.examples_layer.is_file():
+        written += displacement_pictures(asset, pictures)
         written += body_pictures(asset, pictures, session / "truth")
     timings.add_row("pictures", ", ".join(p.name for p in written), f"{time.perf_counter() - step:.1f}")
 

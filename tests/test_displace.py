@@ -1,8 +1,9 @@
 """displace: per-scan displacement atlases and examples.usda, checked against the virtual session's truth.
 
-Measured on the quick session (seed 0, arm_05 + torso_04 + reference, level 5): displaced samples that hit the
-scan lie 0.24-0.28 mm (mean) / 0.62-0.70 mm (95 %) from the true surface; filled samples 1.4-4.3 mm (mean) /
-5.8-23 mm (95 %; the worst in the arm's armpit and open ends); coverage about 0.75-0.77.
+The fixture builds the quick session's reference, arm_05 and torso_04 (seed 0) through the displace stage, the
+template refitted to the three scans (§4.3). Displaced samples that hit the scan lie about 0.24 mm (mean) from the
+true surface; filled samples a few millimetres (the worst at the hands, which the cage's hand cannot follow, and
+the arm's open ends); coverage about 0.75-0.79. The whole sessions' figures are in docs/metrics.md.
 """
 
 from __future__ import annotations
@@ -124,3 +125,123 @@ def test_rerun_skips(built):
     root, _, _, _ = built
     reports = build(root / "session", root / "asset", stages=STAGES)
     assert all(r.status == "skipped" for r in reports), [(r.stage, r.status) for r in reports]
+
+
+def test_template_was_refitted_to_every_scan(built):
+    from pipeline.asset import read_layer_stamp
+    from pipeline.usd.cage import read_cage
+
+    _, layout, session, _ = built
+    cage = read_cage(layout.cage_layer)
+    r = cage.report
+    assert r["refit"] and r["refitExamples"] == len(session.scans) and r["refitLevel"] == 3
+    shift = np.linalg.norm(cage.points - cage.fit_points, axis=1)
+    assert shift.max() > 1e-4  # the refit moved the cage (posable:cage:fitPoints keeps where it was)
+    assert 0 < r["refitShiftMeanMm"] < 10 and r["refitShiftMaxMm"] < 30
+    assert r["refitMeanAbsDisplacementAfterMm"] <= 1.05 * r["refitMeanAbsDisplacementBeforeMm"]
+    assert 0.3 < r["refitCoverageAfter"] <= 1.0
+    np.testing.assert_allclose(cage.points[cage.point_mirror] * [-1, 1, 1], cage.points, atol=1e-6)  # float32
+    inputs = read_layer_stamp(layout.cage_layer)["inputs"]
+    assert {f"scans/{s.name}.usdc" for s in session.scans} <= set(inputs)
+
+
+def test_evaluation_section_against_truth(built):
+    from pipeline.evaluate import displacement
+
+    _, layout, session, _ = built
+    assert displacement.needs(layout, session) == layout.examples_layer
+    result = displacement.section(layout, session, session.truth_dir)
+    assert set(result["per_scan"]) == {s.name for s in session.scans}
+    assert 0.3 <= result["coverage"]["min"] <= result["coverage"]["mean"] <= 1.0
+    assert result["measured_error_mm"]["mean"] < 0.5 and result["measured_error_mm"]["p95"] < 1.5
+    assert 0 < result["filled_error_mm"]["mean"] < 6.0
+    assert all(len(row) == 2 for row in displacement.rows(result))
+
+
+def test_pictures_are_written_with_their_sizes(built, tmp_path):
+    import OpenImageIO as oiio
+
+    from pipeline.displacement_pictures import displacement_pictures
+
+    _, layout, _, _ = built
+    paths = displacement_pictures(layout.root, tmp_path, "arm_05", width=160)
+    assert [p.name for p in paths] == ["displacement_arm_05.png", "displacement_arm_05_measured.png",
+                                       "displacement_arm_05_filled.png", "displacement_arm_05_surface.png"]
+    sizes = []
+    for path in paths:
+        spec = oiio.ImageInput.open(str(path)).spec()
+        sizes.append((spec.width, spec.height, spec.nchannels))
+    panel = sizes[1]
+    assert panel[0] == 160 and sizes[2] == sizes[3] == panel
+    assert sizes[0][0] == 8 + 3 * (160 + 8) and sizes[0][1] > panel[1]  # three captioned panels in a row
+    default = displacement_pictures(layout.root, tmp_path / "default", width=120)  # first non-reference example
+    assert default[0].name == "displacement_arm_05.png"
+
+
+def _srgb_to_linear(c):
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def test_picture_colours_on_a_known_field(built, tmp_path):
+    import shutil
+
+    from pipeline.asset import AssetLayout
+    from pipeline.displacement_pictures import (
+        NEGATIVE,
+        POSITIVE,
+        ZERO,
+        colour_scale,
+        displacement_colours,
+        displacement_panels,
+    )
+    from pipeline.formats.exr import AtlasMeta, read_atlas, write_atlas
+    from pipeline.render import BACKGROUND
+
+    _, layout, _, _ = built
+    np.testing.assert_array_equal(displacement_colours(np.array([0.0, -0.01, 0.01, 0.5]), 0.01),
+                                  np.array([ZERO, NEGATIVE, POSITIVE, POSITIVE], dtype=np.uint8))
+    copy = AssetLayout(tmp_path / "asset")
+    for part in ("template", "rig"):
+        shutil.copytree(layout.root / part, copy.root / part)
+    d, c, meta = read_atlas(layout.displacement_texture("arm_05"))
+    for value in (0.0, 0.004, -0.001):  # 4 mm is past the 2 mm floor of the scale
+        write_atlas(copy.displacement_texture("arm_05"), np.full_like(d, value), np.ones_like(c),
+                    AtlasMeta("arm_05", meta.level))
+        stored = float(np.float32(value))
+        colour = displacement_colours(np.array([stored]), colour_scale(np.array([stored]), np.array([True])))[0]
+        assert np.argmax(colour) == 2 and (colour[1] > 150 if value > 0 else colour[0] > 100 if value < 0 else True)
+        panels, captions = displacement_panels(copy.root, "arm_05", width=160)
+        image = panels[1].reshape(-1, 3).astype(float)
+        surface = np.abs(image - BACKGROUND).sum(axis=1) > 30
+        surface[-(160 // 8):] = False  # not the colour bar's rows
+        assert surface.mean() > 0.05
+        # Shading scales the albedo in linear light: every surface pixel has the colour's linear channel ratios.
+        linear = _srgb_to_linear(image[surface] / 255)
+        hue = linear / linear.sum(axis=1, keepdims=True)
+        expected = _srgb_to_linear(colour.astype(float) / 255)
+        np.testing.assert_allclose(np.median(hue, axis=0), expected / expected.sum(), atol=0.02)
+        assert "100 % measured" in captions[1]
+
+
+def test_a_cage_layer_without_fit_points_reads_back_its_points(built, tmp_path):
+    import shutil
+
+    from pipeline.usd.cage import cage_stage, read_cage
+
+    _, layout, _, _ = built
+    cage = read_cage(layout.cage_layer)
+    shutil.copytree(layout.skeleton_layer.parent, tmp_path / "rig")
+    layer = cage_stage(cage.points, cage.faces, cage.joint_indices, cage.joint_weights, cage.st, cage.point_mirror,
+                       cage.face_mirror, cage.face_datasets, cage.point_names, cage.atlas_level, cage.atlas_gutter,
+                       {"refit": False})
+    path = tmp_path / "template" / "cage.usda"
+    path.parent.mkdir()
+    assert layer.Export(str(path))
+    again = read_cage(path)
+    assert not again.report["refit"]
+    np.testing.assert_array_equal(again.fit_points, again.points)
+    np.testing.assert_array_equal(again.points, cage.points)
+    with pytest.raises(ValueError, match="fit_points"):
+        cage_stage(cage.points, cage.faces, cage.joint_indices, cage.joint_weights, cage.st, cage.point_mirror,
+                   cage.face_mirror, cage.face_datasets, cage.point_names, cage.atlas_level, cage.atlas_gutter, {},
+                   fit_points=cage.points[:3])

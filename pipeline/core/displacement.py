@@ -33,7 +33,9 @@ Array = NDArray[np.float64]
 DEFAULT_MAX_DISTANCE_FRACTION = 0.5
 """:func:`default_max_distance` in units of the mean control-face edge length. Rays from a limit surface start
 crossing at about its radius of curvature, which on a limb cage of 6-8 points per ring is one to 1.5 edge
-lengths; half an edge keeps well inside that and still covers a refitted template's typical 1-2 cm gap."""
+lengths; half an edge keeps well inside that and still covers a refitted template's typical 1-2 cm gap. Tightening it
+after the refit (0.3, 0.2 edges) was measured on the quick session: the measured error stays 0.234 mm, coverage falls
+(0.781 -> 0.767 -> 0.743) and the filled error rises, so it stays at 0.5 (docs/design.md, "Refit")."""
 
 
 def cast_displacements(
@@ -162,3 +164,61 @@ def default_max_distance(
     total = np.bincount(faces.ravel(), weights=corner_size, minlength=n_samples)
     uses = np.bincount(faces.ravel(), minlength=n_samples)
     return fraction * total / uses
+
+
+MIRROR = np.array([-1.0, 1.0, 1.0])
+"""The sagittal mirror ``x -> -x`` as a diagonal (as :data:`pipeline.core.cage.MIRROR`)."""
+
+
+def combine_offsets(
+    offsets: ArrayLike,
+    measured: ArrayLike,
+    fallback: ArrayLike,
+    point_mirror: ArrayLike | None = None,
+    min_count: int = 1,
+) -> tuple[Array, NDArray[np.int64]]:
+    """Robust per-vertex combination of the examples' offsets for the refit (§4.3): the median where measured.
+
+    Parameters
+    ----------
+    offsets : (E, N, 3) float; for each example ``e`` and control vertex ``i``, the vector from the template's
+        limit point to the hole-filled displaced surface, brought into the bind pose (metres).
+    measured : (E, N) bool; whether example ``e``'s ray at vertex ``i`` hit the scan (a filled value is not data).
+    fallback : (N, 3) float; what a vertex takes when fewer than ``min_count`` examples measured it (the template
+        stage passes zeros: the vertex keeps its limit point).
+    point_mirror : (N,) int or None; the mirror image of each vertex under ``x -> -x``. With it, each vertex
+        pools its own measurements with the mirrored measurements of its mirror vertex, so the result is exactly
+        mirror-symmetric (``out[m[i]] = out[i] * (-1, 1, 1)``; ``x = 0`` on the plane) and a side that few
+        examples saw borrows from the other.
+    min_count : int >= 1; the fewest pooled measurements a vertex's median may rest on.
+
+    Returns
+    -------
+    combined : (N, 3) float64, the coordinate-wise median over the pooled measurements, or the fallback
+        (symmetrised with the mirror) where there are fewer than ``min_count``.
+    counts : (N,) int64, how many pooled measurements each vertex has.
+    """
+    off = np.asarray(offsets, dtype=np.float64)
+    seen = np.asarray(measured, dtype=bool)
+    fb = np.asarray(fallback, dtype=np.float64)
+    if off.ndim != 3 or off.shape[2] != 3 or seen.shape != off.shape[:2] or fb.shape != off.shape[1:]:
+        raise ValueError(f"offsets (E, N, 3), measured (E, N), fallback (N, 3): got {off.shape}, {seen.shape}, "
+                         f"{fb.shape}")
+    n = off.shape[1]
+    if isinstance(min_count, bool) or int(min_count) != min_count or min_count < 1:
+        raise ValueError(f"min_count: expected an integer >= 1, got {min_count!r}")
+    if point_mirror is not None:
+        mirror = np.asarray(point_mirror, dtype=np.int64)
+        if mirror.shape != (n,) or mirror.min() < 0 or mirror.max() >= n or (mirror[mirror] != np.arange(n)).any():
+            raise ValueError("point_mirror: expected an involution of shape (N,)")
+        off = np.concatenate([off, off[:, mirror] * MIRROR])
+        seen = np.concatenate([seen, seen[:, mirror]])
+        fb = 0.5 * (fb + fb[mirror] * MIRROR)
+    with np.errstate(invalid="ignore"):
+        values = np.where(seen[:, :, None], off, np.nan)
+        counts = seen.sum(axis=0)
+        some = counts >= min_count
+        combined = np.where(some[:, None], 0.0, fb)
+        if some.any():
+            combined[some] = np.nanmedian(values[:, some], axis=0)
+    return combined, counts.astype(np.int64)

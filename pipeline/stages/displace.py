@@ -18,8 +18,13 @@ the scan and its coverage: the template does not match it (a bad solve or a wron
 Level: the atlas level the cage's ``st`` was authored for (``posable:cage:atlasLevel``, 5 as in the paper's
 66k-vertex surface), so textures and texture coordinates cannot disagree.
 
-Refitting the template to each scan before displacing (§4.2) is not done in this pass: displacements are taken
-from the posed template itself, which is why the default maximum distance is generous.
+The template these displacements are taken from has been refitted (§4.3) by the template stage
+(:mod:`pipeline.stages.template`, ``TemplateConfig.refit``), so the displace stage casts once from the refitted
+cage. The default maximum distance stays at half a control edge: on the virtual sessions, where no ray passes
+through a gap to a far surface, tightening it only turns measured samples into holes (docs/design.md, "Refit").
+
+:func:`example_samples` reads an example back (its atlas mapped onto the level-``L`` samples of the posed
+template), for the evaluation and the pictures.
 """
 
 from __future__ import annotations
@@ -84,17 +89,29 @@ class DisplaceJob:
     config: DisplaceConfig
 
 
+_SUBDIVISIONS: dict[tuple[Any, ...], Any] = {}
+"""Per process: (faces, n points) -> Subdivision (it caches its operators per level)."""
 _TOPOLOGY: dict[tuple[Any, ...], tuple[Any, Any]] = {}
 """Per worker process: (faces, n points, level, ramp) -> (Subdivision, ThinPlate), built once and reused."""
 
 
-def _topology(faces: np.ndarray, n_points: int, level: int, ramp_rings: int) -> tuple[Any, Any]:
+def cage_subdivision(faces: np.ndarray, n_points: int) -> Any:
+    """The :class:`~pipeline.core.subdivision.Subdivision` of an all-quad cage, built once per process."""
     from pipeline.core.subdivision import Subdivision
+
+    key = (faces.shape, faces.tobytes(), n_points)
+    if key not in _SUBDIVISIONS:
+        _SUBDIVISIONS[key] = Subdivision(np.full(len(faces), 4), faces.ravel(), n_points)
+    return _SUBDIVISIONS[key]
+
+
+def topology(faces: np.ndarray, n_points: int, level: int, ramp_rings: int) -> tuple[Any, Any]:
+    """The cage's ``(Subdivision, ThinPlate)`` for one level and ramp, built once per worker process and reused."""
     from pipeline.core.thinplate import ThinPlate
 
     key = (faces.shape, faces.tobytes(), n_points, level, ramp_rings)
     if key not in _TOPOLOGY:
-        subdivision = Subdivision(np.full(len(faces), 4), faces.ravel(), n_points)
+        subdivision = cage_subdivision(faces, n_points)
         faces_L = subdivision.faces(level)
         _TOPOLOGY[key] = (subdivision, ThinPlate(faces_L, subdivision.vertex_count(level), ramp_rings))
     return _TOPOLOGY[key]
@@ -110,7 +127,7 @@ def displace_scan(job: DisplaceJob) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     from pipeline.usd.scans import read_scan_layer
 
     cfg = job.config
-    subdivision, thinplate = _topology(job.faces, len(job.points), cfg.level, cfg.ramp_rings)
+    subdivision, thinplate = topology(job.faces, len(job.points), cfg.level, cfg.ramp_rings)
     posed = posed_cage(job.points, job.joint_indices, job.joint_weights, job.bind, job.frames)
     positions, normals, _ = subdivision.limit(posed, cfg.level)
     vertices, triangles, _, _ = read_scan_layer(job.scan_layer)
@@ -136,7 +153,7 @@ def _displace_one(job: DisplaceJob) -> dict[str, Any]:
         raise InputError(job.scan_layer, f"scan '{job.scan}': only {100 * coverage:.1f} % of the template's samples "
                                          f"hit the scan (coverage {coverage:.3f} < {job.config.min_coverage}); "
                                          "check the solve and the template")
-    subdivision, _ = _topology(job.faces, len(job.points), job.config.level, job.config.ramp_rings)
+    subdivision, _ = topology(job.faces, len(job.points), job.config.level, job.config.ramp_rings)
     grids = subdivision.face_grids(job.config.level)
     meta = AtlasMeta(job.scan, job.config.level, job.pose, job.gutter)
     write_atlas(job.texture, filled[grids], measured[grids].astype(np.float32), meta)
@@ -235,3 +252,56 @@ def read_examples(layout: AssetLayout) -> list[dict[str, Any]]:
         out.append({"scan": str(get("scan")), "dataset": str(get("dataset")), "texture": get("texture").path,
                     "coverage": float(get("coverage")), "level": int(get("level"))})
     return out
+
+
+def atlas_samples(grids: np.ndarray, displacement: np.ndarray, coverage: np.ndarray, n_samples: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """An atlas's ``(F, S, S)`` grids mapped back onto the level-``L`` samples: ``(d (N_L,) float64 metres,
+    measured (N_L,) bool)``.
+
+    ``grids``: :meth:`~pipeline.core.subdivision.Subdivision.face_grids` of the atlas level. Tiles share the samples
+    of their common edges, which hold the same value in each (the writer takes them from one field).
+    """
+    if displacement.shape != grids.shape or coverage.shape != grids.shape:
+        raise ValueError(f"atlas grids {displacement.shape} / {coverage.shape} do not match the cage's {grids.shape}")
+    d = np.zeros(n_samples)
+    measured = np.zeros(n_samples, dtype=bool)
+    d[grids.ravel()] = displacement.ravel()
+    measured[grids.ravel()] = coverage.ravel() > 0.5
+    return d, measured
+
+
+def example_samples(layout: AssetLayout, scan: str, cage: Any = None, rig: dict[str, Any] | None = None
+                    ) -> dict[str, Any]:
+    """One example read back onto its posed template at the atlas level.
+
+    Returns ``positions``, ``normals`` (N_L, 3) of the limit surface of the cage posed with ``scan``'s solved
+    frames, ``faces`` (F_L, 4), ``displacement`` (N_L,) metres and ``measured`` (N_L,) bool from
+    ``displacement/<scan>.exr``, and ``level``. ``cage`` (:func:`pipeline.usd.cage.read_cage`) and ``rig``
+    (:func:`pipeline.usd.skeleton.read_skeleton`) are read from the asset when not given. InputError for a
+    missing layer or atlas, a scan without a solved pose, or an atlas that does not fit the cage.
+    """
+    from pipeline.core.cage import posed_cage
+    from pipeline.formats.exr import read_atlas
+    from pipeline.usd.cage import read_cage
+    from pipeline.usd.skeleton import read_skeleton
+
+    texture = layout.displacement_texture(scan)
+    for path, stage in ((layout.cage_layer, "template"), (layout.skeleton_layer, "solve"), (texture, "displace")):
+        if not path.is_file():
+            raise InputError(path, f"missing: run the {stage} stage first")
+    cage = cage if cage is not None else read_cage(layout.cage_layer)
+    rig = rig if rig is not None else read_skeleton(layout.skeleton_layer)
+    if scan not in rig["scans"]:
+        raise InputError(layout.skeleton_layer, f"no solved pose for scan '{scan}'")
+    d_grids, c_grids, meta = read_atlas(texture)
+    subdivision = cage_subdivision(cage.faces, len(cage.points))
+    grids = subdivision.face_grids(meta.level)
+    try:
+        d, measured = atlas_samples(grids, d_grids, c_grids, subdivision.vertex_count(meta.level))
+    except ValueError as err:
+        raise InputError(texture, f"{err} (level {meta.level})") from None
+    points = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, rig["scans"][scan]["frames"])
+    positions, normals, faces = subdivision.limit(points, meta.level)
+    return {"positions": positions, "normals": normals, "faces": faces, "displacement": d, "measured": measured,
+            "level": meta.level}

@@ -23,6 +23,9 @@ control face, :func:`pipeline.formats.exr.face_corner_st`), UsdSkel binding with
   ``"arm+shoulder"``, ``"shoulder+torso"`` ...), for the blending of §5.2,
 - ``posable:cage:pointNames`` token[N]: ``ring.point`` of each control point (``upper_body/cage.toml``),
 - ``posable:cage:atlasLevel``, ``posable:cage:atlasGutter`` int: the atlas layout ``st`` was made for;
+- ``posable:cage:fitPoints`` point3f[N]: the control points as fitted to the reference scan, before the refit to
+  every scan (§4.3; the paper's Fig. 3(b), the points being Fig. 3(c)), bind pose, metres; absent when the cage was
+  not refitted;
 
 and ``customData["posable:template"]``, the fit report.
 """
@@ -52,7 +55,8 @@ class CageLayer:
     """The cage as read back from ``template/cage.usda``: bind-pose ``points (N, 3)`` float64 (the layer's float32
     values), ``faces (F, 4)``, UsdSkel influences ``joint_indices``/``joint_weights (N, 2)``, the skeleton's
     ``joint_paths`` and ``bind (J, 4, 4)`` world frames (column vectors), ``st (F, 4, 2)``, the mirror maps, the
-    face data sets, the point names, the atlas layout and the fit report."""
+    face data sets, the point names, the atlas layout, the fit report, and ``fit_points (N, 3)``: the points before
+    the refit (``posable:cage:fitPoints``; equal to ``points`` when the layer has none)."""
 
     points: NDArray[np.float64]
     faces: NDArray[np.int64]
@@ -68,16 +72,19 @@ class CageLayer:
     atlas_level: int
     atlas_gutter: int
     report: dict[str, Any]
+    fit_points: NDArray[np.float64] | None = None
 
 
 def cage_stage(points: NDArray[np.float64], faces: NDArray[np.int64], joint_indices: NDArray[np.integer],
                joint_weights: NDArray[np.floating], st: NDArray[np.float64], point_mirror: NDArray[np.integer],
                face_mirror: NDArray[np.integer], face_datasets: Sequence[Sequence[str]], point_names: Sequence[str],
-               atlas_level: int, atlas_gutter: int, report: Mapping[str, Any]) -> Any:
+               atlas_level: int, atlas_gutter: int, report: Mapping[str, Any],
+               fit_points: NDArray[np.float64] | None = None) -> Any:
     """The cage layer as an ``Sdf.Layer`` (module docstring), ready for :func:`pipeline.asset.save_stage_atomically`.
 
     ``points (N, 3)`` metres in the bind pose; ``faces (F, 4)`` outward-wound quads; ``joint_indices``/
-    ``joint_weights (N, 2)``; ``st (F, 4, 2)``; ``point_mirror (N,)``, ``face_mirror (F,)``. The reference to the
+    ``joint_weights (N, 2)``; ``st (F, 4, 2)``; ``point_mirror (N,)``, ``face_mirror (F,)``; ``fit_points (N, 3)``
+    or None: the points before the refit (``posable:cage:fitPoints``, written only when given). The reference to the
     rig is added to a copy of the layer that no stage composes: an in-memory stage could not resolve its relative
     path (it resolves once the layer is saved as ``template/cage.usda``).
     """
@@ -117,6 +124,12 @@ def cage_stage(points: NDArray[np.float64], faces: NDArray[np.int64], joint_indi
         Vt.TokenArray(list(point_names)))
     prim.CreateAttribute("posable:cage:atlasLevel", Sdf.ValueTypeNames.Int, custom=True).Set(int(atlas_level))
     prim.CreateAttribute("posable:cage:atlasGutter", Sdf.ValueTypeNames.Int, custom=True).Set(int(atlas_gutter))
+    if fit_points is not None:
+        fit = np.ascontiguousarray(fit_points, dtype=np.float32)
+        if fit.shape != (len(points), 3):
+            raise ValueError(f"fit_points: expected shape ({len(points)}, 3), got {fit.shape}")
+        prim.CreateAttribute("posable:cage:fitPoints", Sdf.ValueTypeNames.Point3fArray, custom=True).Set(
+            Vt.Vec3fArray.FromNumpy(fit))
     root.SetCustomDataByKey("posable:template", dict(report))
 
     # A copy of the authored layer that no stage composes: the reference is added there.
@@ -142,8 +155,11 @@ def read_cage(path: str | Path) -> CageLayer:
     tags = prim.GetAttribute("posable:cage:faceDatasets").Get()
     datasets = tuple(tuple(str(t).split(DATASET_SEPARATOR)) for t in tags)
     st = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st").Get(), dtype=np.float64).reshape(len(faces), 4, 2)
+    points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
+    fit_attr = prim.GetAttribute("posable:cage:fitPoints")
+    fit = fit_attr.Get() if fit_attr.IsValid() else None
     return CageLayer(
-        points=np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64),
+        points=points,
         faces=faces,
         joint_indices=np.asarray(idx_pv.Get(), dtype=np.int64).reshape(-1, k),
         joint_weights=np.asarray(w_pv.Get(), dtype=np.float64).reshape(-1, k),
@@ -157,4 +173,5 @@ def read_cage(path: str | Path) -> CageLayer:
         atlas_level=int(prim.GetAttribute("posable:cage:atlasLevel").Get()),
         atlas_gutter=int(prim.GetAttribute("posable:cage:atlasGutter").Get()),
         report=dict(root.GetCustomDataByKey("posable:template") or {}),
+        fit_points=np.asarray(fit, dtype=np.float64) if fit is not None else points.copy(),
     )
