@@ -30,10 +30,16 @@ $(BLENDER_STAMP):
 
 blender: $(BLENDER_STAMP)
 
+# Debian's chromium: the report test opens the HTML report in it, headless.
+CHROMIUM := /usr/bin/chromium
+$(CHROMIUM):
+	command -v chromium >/dev/null || (command -v apt-get >/dev/null && apt-get update -qq && apt-get install -y -qq chromium) \
+	  || echo "warning: could not install chromium; the report's browser test will be skipped"
+
 demo: $(STAMP)
 	$(VENV)/bin/posable demo build/demo
 
-test: $(STAMP) $(OSD_HEADER) $(BLENDER_STAMP)
+test: $(STAMP) $(OSD_HEADER) $(BLENDER_STAMP) $(CHROMIUM)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)

@@ -22,6 +22,7 @@ from pipeline.evaluate import evaluate, metrics_table
 from pipeline.executor import make_executor
 from pipeline.formats.images import write_png
 from pipeline.pictures import session_pictures
+from pipeline.report import write_report
 from pipeline.session import load_session
 from pipeline.synth.session import synthesize
 
@@ -66,8 +67,14 @@ def run_demo(out: Path, workers: int | str | None = "auto", console: Console | N
         written += body_pictures(asset, pictures, session / "truth")
     timings.add_row("pictures", ", ".join(p.name for p in written), f"{time.perf_counter() - step:.1f}")
 
+    step = time.perf_counter()
+    console.rule("[bold]report")
+    report = write_report(asset, out / "report", session / "truth", metrics, pictures)
+    timings.add_row("report", str(report.relative_to(out)), f"{time.perf_counter() - step:.1f}")
+
     console.print(timings)
     console.print(metrics_table(metrics))
     console.print(f"session:  {session}\nasset:    {asset / 'asset.usda'}\nmetrics:  {out / 'metrics.json'}\n"
-                  f"pictures: {pictures}")
-    return {"session": session, "asset": asset, "pictures": pictures, "metrics": out / "metrics.json"}
+                  f"pictures: {pictures}\nreport:   {report}")
+    return {"session": session, "asset": asset, "pictures": pictures, "metrics": out / "metrics.json",
+            "report": report}
