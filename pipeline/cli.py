@@ -51,6 +51,22 @@ def cmd_synth(args: argparse.Namespace) -> int:
 def cmd_render(args: argparse.Namespace) -> int:
     from pipeline.pictures import render_request
 
+    if args.take:
+        from pipeline.bake import parse_frames
+        from pipeline.formats.images import write_png
+        from pipeline.take_pictures import take_contact_sheet
+
+        frames = None
+        if args.frames:
+            a, b = parse_frames(args.frames)
+            frames = list(range(a, b + 1)) if b - a + 1 <= args.count else None
+            if frames is None:
+                from pipeline.take_pictures import pick_frames
+
+                frames = pick_frames(a, b, args.count)
+        write_png(Path(args.out), take_contact_sheet(Path(args.source), args.take, frames, args.count))
+        console.print(f"wrote {args.out}")
+        return 0
     if args.cage:
         from pipeline.cage_pictures import cage_picture
         from pipeline.errors import InputError
@@ -67,10 +83,22 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _executor(args: argparse.Namespace):
+    """The executor of ``--workers`` and ``--scheduler`` (a Dask cluster is started only when work needs it)."""
+    from pipeline.executor import make_executor
+
+    return make_executor(getattr(args, "workers", None), getattr(args, "scheduler", None))
+
+
 def cmd_build(args: argparse.Namespace) -> int:
     from pipeline.build import build
+    from pipeline.executor import close_executor
 
-    reports = build(Path(args.session), Path(args.asset), workers=args.workers, wait=args.wait)
+    executor = _executor(args)
+    try:
+        reports = build(Path(args.session), Path(args.asset), workers=executor, wait=args.wait)
+    finally:
+        close_executor(executor)
     for report in reports:
         console.print(f"{report.stage:10s} {report.status:8s} {report.summary}")
     return 0
@@ -79,10 +107,15 @@ def cmd_build(args: argparse.Namespace) -> int:
 def _run_one_stage(args: argparse.Namespace, stage: str, config=None):
     from pipeline.asset import open_asset
     from pipeline.build import build
+    from pipeline.executor import close_executor
 
     layout, session_dir = open_asset(args.asset)
-    (report,) = build(session_dir, layout.root, workers=getattr(args, "workers", 1), wait=args.wait,
-                      stages=(stage,), configs={stage: config} if config is not None else None)
+    executor = _executor(args)
+    try:
+        (report,) = build(session_dir, layout.root, workers=executor, wait=args.wait,
+                          stages=(stage,), configs={stage: config} if config is not None else None)
+    finally:
+        close_executor(executor)
     console.print(f"{report.stage} {report.status}: {report.summary} ({report.seconds:.1f} s)")
     return layout, session_dir
 
@@ -225,6 +258,40 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return 1 if errors else 0
 
 
+def cmd_bake(args: argparse.Namespace) -> int:
+    from pipeline.bake import BakeOptions, bake, parse_frames
+    from pipeline.executor import close_executor
+
+    if args.chunk is not None and args.chunk < 1:
+        raise InputError("--chunk", f"expected at least 1 frame per chunk, got {args.chunk}")
+    options = BakeOptions(args.take, parse_frames(args.frames) if args.frames else None, args.chunk, args.stitch,
+                          args.wait, Path(args.retarget) if args.retarget else None, not args.no_normals)
+    executor = _executor(args)
+    try:
+        report = bake(Path(args.asset), Path(args.motion), options, executor)
+    finally:
+        close_executor(executor)
+    if report.chunks:
+        table = Table(title=f"bake {report.take}: {report.folder}")
+        for column in ("chunk", "frames", "status", "MB", "seconds"):
+            table.add_column(column, justify="left" if column in ("chunk", "status") else "right")
+        for c in report.chunks:
+            table.add_row(Path(c.path).name, str(c.frames), c.status, f"{c.bytes / 1e6:.1f}",
+                          f"{c.seconds:.1f}" if c.status == "baked" else "")
+        console.print(table)
+    skipped = sum(c.status == "skipped" for c in report.chunks)
+    if report.chunks:
+        line = (f"{report.frames_baked} frames baked in {report.seconds:.1f} s"
+                f" ({report.frames_per_second:.1f} frames/s, {report.scheduler})" if report.frames_baked else
+                "nothing to bake")
+        console.print(line + (f"; {skipped} chunks up to date" if skipped else ""))
+    if report.stitched is not None:
+        s = report.stitched
+        console.print(f"stitched {len(s.chunks)} chunks, frames {s.first}-{s.last} "
+                      f"({'up to date' if s.status == 'skipped' else 'written'}): shot {s.shot}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline.demo import run_demo
 
@@ -255,6 +322,15 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--workers", default="1", metavar="N",
                        help="local worker processes for per-scan work: a number, 'auto' or 'none' (default 1)")
 
+    def scheduler(p: argparse.ArgumentParser, what: str = "per-scan work") -> None:
+        p.add_argument("--workers", default=None, metavar="N",
+                       help=f"worker processes for {what}: a number, 'auto' or 'none' (default 1; with "
+                            "--scheduler local, the LocalCluster's workers, default one per core)")
+        p.add_argument("--scheduler", default="none", metavar="none|local|ADDRESS",
+                       help=f"where to run {what}: 'none' (this machine, see --workers), 'local' (a Dask "
+                            "LocalCluster on 127.0.0.1), or a Dask scheduler address such as tcp://host:8786 "
+                            "(workers must see the same paths)")
+
     p = add("synth", cmd_synth, "Write a virtual scanning session (scans, markers, labels, ground truth).")
     p.add_argument("session", metavar="SESSION", help="folder to write the session into")
     p.add_argument("--preset", choices=("quick", "paper"), default="quick",
@@ -268,7 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("session", metavar="SESSION")
     p.add_argument("asset", metavar="ASSET")
     p.add_argument("--wait", action="store_true", help="wait for another run on the same asset instead of failing")
-    workers(p)
+    scheduler(p)
 
     for name, handler, text in (
         ("ingest", cmd_ingest, "Run the ingest stage: the session's scans into USD (asset/scans/*.usdc)."),
@@ -279,7 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
         p = add(name, handler, text)
         p.add_argument("asset", metavar="ASSET", help="an asset folder made by 'posable build'")
         p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")
-        workers(p)
+        scheduler(p)
 
     p = add("solve", cmd_solve, "Solve the skeleton, per-scan poses and local marker positions (paper section 3).")
     p.add_argument("asset", metavar="ASSET")
@@ -294,8 +370,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth", metavar="DIR", help="the truth folder (default: the session's truth/)")
     p.add_argument("--json", metavar="FILE", help="also write every figure to FILE as JSON")
 
-    p = add("render", cmd_render, "Render a scan, a true surface or the subject to a PNG (CPU ray casting).")
-    p.add_argument("source", metavar="SOURCE", help="a .ply file, or a session folder with --scan or --truth")
+    p = add("bake", cmd_bake, "Bake a take (BVH, TRC or C3D) through the posable body into chunked USD caches, "
+                              "value clips and a shot layer (asset/anim/TAKE/).")
+    p.add_argument("asset", metavar="ASSET", help="a composed asset folder")
+    p.add_argument("motion", metavar="MOTION", help="the take: a .bvh (retargeted), .trc or .c3d (solved by IK)")
+    p.add_argument("--take", required=True, metavar="NAME", help="the take's name: asset/anim/NAME/")
+    p.add_argument("--frames", metavar="A-B",
+                   help="bake only frames A-B, as one chunk (one farm task), and do not stitch")
+    p.add_argument("--chunk", type=int, default=None, metavar="N",
+                   help="frames per chunk layer (default 25; with --frames, the whole range is one chunk)")
+    p.add_argument("--stitch", action="store_true",
+                   help="bake nothing: stitch the chunks that exist into value clips and the shot, or exit 2 "
+                        "naming the missing frame ranges")
+    p.add_argument("--retarget", metavar="TOML",
+                   help="retarget map of a BVH take (default assets_templates/upper_body/retarget_mocap.toml)")
+    p.add_argument("--no-normals", action="store_true", help="do not bake the render mesh's normals")
+    p.add_argument("--wait", action="store_true", help="wait for another bake of the same take instead of failing")
+    scheduler(p, "bake chunks")
+
+    p = add("render", cmd_render, "Render a scan, a true surface, the subject, or frames of a baked take to a PNG "
+                                  "(CPU ray casting).")
+    p.add_argument("source", metavar="SOURCE",
+                   help="a .ply file, a session folder with --scan or --truth, or an asset folder with --take")
+    p.add_argument("--take", metavar="NAME", help="SOURCE is an asset: a contact sheet of the baked take NAME")
+    p.add_argument("--frames", metavar="A-B", help="with --take: the frames to draw (default the whole take)")
+    p.add_argument("--count", type=int, default=8, help="with --take: how many frames (default 8)")
     p.add_argument("--scan", help="name of a scan of the session")
     p.add_argument("--truth", help="name of a scan or held-out pose whose true surface to draw")
     p.add_argument("--view", default="front", help="front, back, left, right or three-quarter")

@@ -1,10 +1,18 @@
-"""One interface for per-item work (per scan, per chunk): serial or local processes.
+"""One interface for per-item work (per scan, per chunk): serial, local processes, or a Dask cluster.
 
 Stages call ``executor.map(fn, items, label=...)``; ``fn`` must be a module-level function
 (so it can be sent to another process) taking one item. Results come back in item order as
 :class:`Outcome` values: an item whose input is bad (:class:`~pipeline.errors.InputError`)
 fails alone and the others still finish; any other exception is an internal error and is
-re-raised. A progress bar shows items done when the output is a terminal.
+re-raised. A progress bar shows items done when the output is a terminal (``weights``: how
+many units each item counts for, e.g. the frames of a bake chunk).
+
+:class:`DaskExecutor` (ARCHITECTURE §8) runs the items as tasks of a ``distributed`` cluster:
+a ``LocalCluster`` of worker processes that listens on 127.0.0.1 only and has no dashboard
+(a Dask scheduler runs whatever its clients send), or an existing scheduler at
+``tcp://host:port``. A worker lost mid-item is the scheduler's to handle: the item is run again
+on another worker (up to ``distributed.scheduler.allowed-failures`` times), so ``fn`` must be
+safe to rerun (posable's writes are atomic). The workers must see the same file system paths.
 """
 
 from __future__ import annotations
@@ -12,6 +20,8 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
+import re
+import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
@@ -42,7 +52,16 @@ class Executor(Protocol):
 
     workers: int
 
-    def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str) -> list[Outcome[T, R]]: ...
+    def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str,
+            weights: Sequence[int] | None = None) -> list[Outcome[T, R]]: ...
+
+
+def _weights(items: Sequence[Any], weights: Sequence[int] | None) -> list[int]:
+    if weights is None:
+        return [1] * len(items)
+    if len(weights) != len(items):
+        raise ValueError(f"need one weight per item: {len(weights)} weights for {len(items)} items")
+    return [int(w) for w in weights]
 
 
 def progress_bar(label: str, total: int) -> Progress:
@@ -66,12 +85,14 @@ class SerialExecutor:
 
     workers = 1
 
-    def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str) -> list[Outcome[T, R]]:
+    def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str,
+            weights: Sequence[int] | None = None) -> list[Outcome[T, R]]:
         out = []
-        with progress_bar(label, len(items)) as progress:
-            for item in items:
+        units = _weights(items, weights)
+        with progress_bar(label, sum(units)) as progress:
+            for item, unit in zip(items, units, strict=True):
                 out.append(_guarded(fn, item))
-                progress.advance(progress.task_ids[0])
+                progress.advance(progress.task_ids[0], unit)
         return out
 
 
@@ -87,30 +108,158 @@ class ProcessExecutor:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = workers
 
-    def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str) -> list[Outcome[T, R]]:
+    def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str,
+            weights: Sequence[int] | None = None) -> list[Outcome[T, R]]:
         results: dict[int, Outcome[T, R]] = {}
+        units = _weights(items, weights)
         pool_args = {"max_workers": self.workers, "mp_context": _CONTEXT}
-        with progress_bar(label, len(items)) as progress, cf.ProcessPoolExecutor(**pool_args) as pool:
+        with progress_bar(label, sum(units)) as progress, cf.ProcessPoolExecutor(**pool_args) as pool:
             futures = {pool.submit(_guarded, fn, item): i for i, item in enumerate(items)}
             for future in cf.as_completed(futures):
                 results[futures[future]] = future.result()  # internal errors propagate here
-                progress.advance(progress.task_ids[0])
+                progress.advance(progress.task_ids[0], units[futures[future]])
         return [results[i] for i in range(len(items))]
 
 
-def make_executor(workers: int | str | None) -> Executor:
-    """``None``/``1``/``"none"`` -> serial; ``N`` -> N local processes; ``"auto"`` -> one per core."""
+_ADDRESS = re.compile(r"^(tcp|tls|inproc|ucx)://[^\s/]+$|^[^\s:/]+:\d+$")
+
+
+class DaskExecutor:
+    """Runs items as tasks on a Dask ``distributed`` cluster (module docstring).
+
+    ``address``: an existing scheduler (``tcp://host:port``); None starts a ``LocalCluster`` of ``workers``
+    processes (one thread each) on 127.0.0.1 without a dashboard when first needed. ``retries``: extra tries of
+    an item whose function raised (a worker that died is retried by the scheduler regardless). Use it as a
+    context manager, or call :meth:`close`, to stop a local cluster.
+    """
+
+    def __init__(self, address: str | None = None, workers: int | None = None, retries: int = 1,
+                 connect_timeout: float = 10.0) -> None:
+        if address is not None and not _ADDRESS.match(address):
+            raise InputError("--scheduler", f"expected 'none', 'local' or a scheduler address like "
+                                            f"tcp://127.0.0.1:8786, got {address!r}")
+        if workers is not None and workers < 1:
+            raise InputError("--workers", f"expected at least 1 worker, got {workers}")
+        self.address = address
+        self._workers = workers
+        self.retries = int(retries)
+        self.connect_timeout = float(connect_timeout)
+        self.cluster: Any = None
+        self.client: Any = None
+
+    @property
+    def workers(self) -> int:
+        if self.client is not None:
+            return max(1, len(self.client.scheduler_info(n_workers=-1).get("workers", {})))
+        return self._workers or max(1, os.cpu_count() or 1)
+
+    def start(self) -> Any:
+        """Connect (or start the local cluster) now; returns the ``distributed.Client``."""
+        if self.client is not None:
+            return self.client
+        import logging
+
+        from distributed import Client, LocalCluster
+
+        quiet = logging.getLogger().getEffectiveLevel() > logging.INFO  # -v shows distributed's own log
+        if quiet:
+            logging.getLogger("distributed").setLevel(logging.ERROR)
+        if self.address is None:
+            import dask
+
+            # Loopback only, no dashboard; the scheduler's small HTTP server (health, metrics) on a free port.
+            # Workers keep glibc's adaptive malloc: the nanny's default MALLOC_TRIM_THRESHOLD_ (65536) also fixes
+            # the mmap threshold, so every large numpy temporary becomes fresh pages (bakes ran twice as slow).
+            with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+                self.cluster = LocalCluster(n_workers=self._workers or max(1, os.cpu_count() or 1),
+                                            threads_per_worker=1, processes=True, host="127.0.0.1",
+                                            dashboard_address=None, worker_dashboard_address=None,
+                                            silence_logs=logging.ERROR if quiet else logging.INFO,
+                                            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+            self.client = Client(self.cluster, set_as_default=False)
+        else:
+            try:
+                self.client = Client(self.address, timeout=self.connect_timeout, set_as_default=False)
+            except (OSError, TimeoutError) as exc:
+                raise InputError("--scheduler", f"cannot reach the Dask scheduler at {self.address}: {exc}") from None
+        return self.client
+
+    def close(self) -> None:
+        """Disconnect; stop the local cluster if this executor started it."""
+        client, cluster = self.client, self.cluster
+        self.client = self.cluster = None
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+
+    def __enter__(self) -> DaskExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def map(self, fn: Callable[[T], R], items: Sequence[T], *, label: str,
+            weights: Sequence[int] | None = None) -> list[Outcome[T, R]]:
+        from distributed import as_completed
+
+        units = _weights(items, weights)
+        if not items:
+            return []
+        client = self.start()
+        token = uuid.uuid4().hex[:8]
+        futures = [client.submit(_guarded, fn, item, key=f"{label.split()[0]}-{token}-{i}", pure=False,
+                                 retries=self.retries) for i, item in enumerate(items)]
+        index = {f.key: i for i, f in enumerate(futures)}
+        results: dict[int, Outcome[T, R]] = {}
+        try:
+            with progress_bar(label, sum(units)) as progress:
+                for future in as_completed(futures, loop=client.loop):
+                    i = index[future.key]
+                    results[i] = future.result()  # internal errors (and KilledWorker) propagate here
+                    progress.advance(progress.task_ids[0], units[i])
+        except BaseException:
+            client.cancel(futures)
+            raise
+        return [results[i] for i in range(len(items))]
+
+
+def make_executor(workers: int | str | Executor | None, scheduler: str | None = None) -> Executor:
+    """The executor for ``--workers`` and ``--scheduler``.
+
+    ``scheduler`` None/``"none"``: ``workers`` None/``1``/``"none"`` -> serial; ``N`` -> N local processes;
+    ``"auto"`` -> one per core. ``"local"``: a :class:`DaskExecutor` with a ``LocalCluster`` of ``workers``
+    processes (one per core for None/``"auto"``). Anything else is a scheduler address (``tcp://host:port``).
+    An executor passed as ``workers`` is returned as it is.
+    """
+    if hasattr(workers, "map"):
+        return workers  # type: ignore[return-value]
+    if scheduler not in (None, "", "none"):
+        n = None if workers in (None, "auto") else _count(workers)
+        return DaskExecutor(None if scheduler == "local" else str(scheduler), n)
     if workers in (None, 1, "1", "none"):
         return SerialExecutor()
     if workers == "auto":
         return ProcessExecutor(max(1, os.cpu_count() or 1))
+    n = _count(workers)
+    return SerialExecutor() if n == 1 else ProcessExecutor(n)
+
+
+def _count(workers: int | str | None) -> int:
     try:
-        n = int(workers)
+        n = int(workers)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         raise InputError("--workers", f"expected a number, 'auto' or 'none', got {workers!r}") from None
     if n < 1:
         raise InputError("--workers", f"expected at least 1 worker, got {n}")
-    return SerialExecutor() if n == 1 else ProcessExecutor(n)
+    return n
+
+
+def close_executor(executor: Executor) -> None:
+    """Stop what ``executor`` started (a Dask cluster); nothing for the others."""
+    close = getattr(executor, "close", None)
+    if close is not None:
+        close()
 
 
 def failures(outcomes: Iterable[Outcome[Any, Any]]) -> list[InputError]:

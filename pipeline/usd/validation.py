@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 KEYWORD = "PosableValidators"
+ROOT = "/Body"
 VARIANT_SET = "pose"
 SURFACE = "/Body/Rig/surface"
 CAGE = "/Body/Rig/cage"
@@ -51,11 +52,22 @@ def _error(name: str, stage: Any, path: str, message: str) -> Any:
     return V.ValidationError(name, V.ValidationErrorType.Error, [site], message)
 
 
+def is_composed_asset(stage: Any) -> bool:
+    """True for a stage with posable's composed ``/Body`` (its payload loaded, or its ``pose`` variants): the
+    validators below check only such stages, since usd-core runs every registered validator on every stage."""
+    body = stage.GetPrimAtPath(ROOT)
+    return bool(body) and (bool(stage.GetPrimAtPath(f"{ROOT}/Rig")) or body.GetVariantSets().HasVariantSet(
+        VARIANT_SET))
+
+
 def _variants(stage: Any) -> Iterator[tuple[str | None, Any]]:
-    """``(variant name, stage with it selected)`` for every ``pose`` variant; ``(None, stage)`` without them."""
+    """``(variant name, stage with it selected)`` for every ``pose`` variant; nothing for a stage that is not a
+    composed asset; ``(None, stage)`` for one without variants."""
     from pxr import Usd
 
-    root = stage.GetDefaultPrim()
+    if not is_composed_asset(stage):
+        return
+    root = stage.GetPrimAtPath(ROOT)
     vset = root.GetVariantSets().GetVariantSet(VARIANT_SET) if root else None
     names = vset.GetVariantNames() if vset else []
     if not names:
@@ -64,7 +76,7 @@ def _variants(stage: Any) -> Iterator[tuple[str | None, Any]]:
     probe = Usd.Stage.Open(stage.GetRootLayer(), Usd.Stage.LoadAll)
     probe.SetEditTarget(probe.GetSessionLayer())
     for name in names:
-        probe.GetDefaultPrim().GetVariantSets().GetVariantSet(VARIANT_SET).SetVariantSelection(name)
+        probe.GetPrimAtPath(ROOT).GetVariantSets().GetVariantSet(VARIANT_SET).SetVariantSelection(name)
         yield name, probe
 
 
@@ -171,6 +183,8 @@ def check_skeleton_bindings(stage: Any, time_range: Any = None) -> list[Any]:
 
 
 def check_provenance(stage: Any, time_range: Any = None) -> list[Any]:
+    if not is_composed_asset(stage):
+        return []
     stamp = dict(stage.GetRootLayer().customLayerData).get("posable")
     if not stamp or "digest" not in stamp:
         return [_error("MissingProvenance", stage, "/", f"{stage.GetRootLayer().identifier}: no posable "

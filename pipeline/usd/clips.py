@@ -1,0 +1,204 @@
+"""Baked takes as USD value clips: chunk layers, the stitched clip layer and the shot (ARCHITECTURE §3, bake).
+
+Layers of ``asset/anim/<take>/`` (notes/usd-26.11.md §5, §8; docs/file-formats.md)::
+
+    <take>.<first>-<last>.usdc  one chunk: time samples at frames first..last (time code = frame number) of
+                                /Body/Rig/surface  points, normals (vertex), extent      the render mesh
+                                /Body/Rig/ShotAnim rotations, translations (SkelAnimation; joints and scales
+                                                   as defaults)                          the skeleton
+                                and nothing else: a clip file holds no composition arcs, no variants and no
+                                topology, only values that UsdUtils.StitchClips can gather
+    <take>.usda                 UsdUtils.StitchClips' result: ``clips`` on /Body (clip set ``default``,
+                                ``primPath`` /Body, one clip per chunk, active from its first frame) and
+                                sublayered <take>.topology.usda (the chunks' prims and attribute declarations,
+                                ShotAnim's joints and scales) and <take>.manifest.usda (the animated attributes)
+    shot.usda                   the shot a DCC opens: sublayers <take>.usda, /Body references the asset
+                                (@../../asset.usda@) and points the Skeleton's ``skel:animationSource`` at
+                                /Body/Rig/ShotAnim, so the skinned proxy cage plays with the render mesh;
+                                ``timeCodesPerSecond``/``framesPerSecond`` of the take, start and end authored
+
+Why the paths: value clips apply to the prim they are anchored on and everything below it, in the namespace of the
+clip files' ``primPath``. Anchoring them on /Body with ``primPath`` /Body makes a chunk's /Body/Rig/surface.points
+land on the asset's render mesh, and its /Body/Rig/ShotAnim on a SkelAnimation that only the shot names. Clip
+opinions are as strong as the layer that anchors them (the shot's layer stack), so they beat the pose variant's
+points, which come through the asset's reference and payload. At the default time (no time code) the mesh shows
+the asset's selected pose. Every layer authors ``metersPerUnit = 1`` and ``upAxis = "Y"``, and all of a take's
+layers carry the take's frame rate as ``timeCodesPerSecond`` and ``framesPerSecond``, so nothing is retimed.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import shutil
+import uuid
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.usd.composed import ROOT, SKELETON, SURFACE
+
+CLIP_ROOT = ROOT
+"""The prim the clips are anchored on, and their ``primPath`` in the chunk files."""
+RIG = f"{ROOT}/Rig"
+SHOT_ANIM = f"{RIG}/ShotAnim"
+"""The take's SkelAnimation, which the shot's Skeleton plays."""
+CLIP_SET = "default"
+ASSET_FROM_TAKE = "../../asset.usda"
+"""The asset's interface, relative to ``anim/<take>/``."""
+BAKE_KEY = "posable:bake"
+"""``customLayerData`` key of a chunk's description (take, frames, point count, extent)."""
+
+
+def _root_metadata(layer: Any, frame_rate: float, start: float, end: float) -> None:
+    layer.timeCodesPerSecond = float(frame_rate)
+    layer.framesPerSecond = float(frame_rate)
+    layer.startTimeCode = float(start)
+    layer.endTimeCode = float(end)
+    layer.pseudoRoot.SetInfo("metersPerUnit", 1.0)
+    layer.pseudoRoot.SetInfo("upAxis", "Y")
+
+
+def chunk_layer(frames: Sequence[int], points: NDArray[np.float32], normals: NDArray[np.float32] | None,
+                joint_paths: Sequence[str], rotations: NDArray[np.float32], translations: NDArray[np.float32],
+                frame_rate: float, info: Mapping[str, Any]) -> Any:
+    """One chunk as an anonymous ``Sdf.Layer`` (crate), time samples at ``frames`` (module docstring).
+
+    ``points``/``normals (F, N, 3)`` float32 metres and unit normals of the render mesh; ``rotations (F, J, 4)``
+    float32 joint-local quaternions stored as USD holds them, ``(x, y, z, w)``; ``translations (F, J, 3)``
+    float32 joint-local translations in metres, in the order of ``joint_paths`` (the Skeleton's joints);
+    ``info``: what the chunk is, kept in ``customLayerData["posable:bake"]`` (numbers, strings, and 1-D arrays
+    stored as ``double[]``).
+    """
+    from pxr import Gf, Sdf, Vt
+
+    frames = [int(f) for f in frames]
+    if not frames or any(b != a + 1 for a, b in itertools.pairwise(frames)):
+        raise ValueError(f"frames must be consecutive, got {frames[:3]}...")
+    f_count = len(frames)
+    if points.shape[0] != f_count or rotations.shape[0] != f_count or translations.shape[0] != f_count:
+        raise ValueError("points, rotations and translations need one entry per frame")
+    layer = Sdf.Layer.CreateAnonymous(".usdc")
+    _root_metadata(layer, frame_rate, frames[0], frames[-1])
+    layer.customLayerData = {BAKE_KEY: {k: Vt.DoubleArray.FromNumpy(v) if isinstance(v, np.ndarray) else v
+                                        for k, v in info.items()}}
+    body = Sdf.PrimSpec(layer, ROOT.strip("/"), Sdf.SpecifierOver)
+    rig = Sdf.PrimSpec(body, "Rig", Sdf.SpecifierOver)
+    surface = Sdf.PrimSpec(rig, SURFACE.rsplit("/", 1)[1], Sdf.SpecifierOver)
+    p_attr = Sdf.AttributeSpec(surface, "points", Sdf.ValueTypeNames.Point3fArray)
+    e_attr = Sdf.AttributeSpec(surface, "extent", Sdf.ValueTypeNames.Float3Array)
+    n_attr = None
+    if normals is not None:
+        n_attr = Sdf.AttributeSpec(surface, "normals", Sdf.ValueTypeNames.Normal3fArray)
+        n_attr.SetInfo("interpolation", "vertex")
+    anim = Sdf.PrimSpec(rig, SHOT_ANIM.rsplit("/", 1)[1], Sdf.SpecifierDef, "SkelAnimation")
+    joints = Sdf.AttributeSpec(anim, "joints", Sdf.ValueTypeNames.TokenArray, Sdf.VariabilityUniform)
+    joints.default = Vt.TokenArray(list(joint_paths))
+    scales = Sdf.AttributeSpec(anim, "scales", Sdf.ValueTypeNames.Half3Array)
+    scales.default = Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * len(joint_paths))
+    r_attr = Sdf.AttributeSpec(anim, "rotations", Sdf.ValueTypeNames.QuatfArray)
+    t_attr = Sdf.AttributeSpec(anim, "translations", Sdf.ValueTypeNames.Float3Array)
+    for i, frame in enumerate(frames):
+        box = [[points[i][:, k].min() for k in range(3)], [points[i][:, k].max() for k in range(3)]]
+        t = float(frame)
+        layer.SetTimeSample(p_attr.path, t, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points[i], np.float32)))
+        if n_attr is not None:
+            layer.SetTimeSample(n_attr.path, t, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(normals[i],
+                                                                                               np.float32)))
+        layer.SetTimeSample(e_attr.path, t, Vt.Vec3fArray.FromNumpy(np.array(box, dtype=np.float32)))
+        layer.SetTimeSample(r_attr.path, t, Vt.QuatfArray.FromNumpy(np.ascontiguousarray(rotations[i],
+                                                                                            np.float32)))
+        layer.SetTimeSample(t_attr.path, t, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(translations[i],
+                                                                                            np.float32)))
+    return layer
+
+
+def read_chunk_info(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """A chunk's ``customLayerData["posable:bake"]``, read from its header only; None if unreadable."""
+    from pxr import Sdf
+
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path), metadataOnly=True)
+    except Exception:  # an unreadable chunk is simply not there; the bake rewrites it
+        return None
+    if layer is None:
+        return None
+    info = dict(layer.customLayerData).get(BAKE_KEY)
+    return dict(info) if info else None
+
+
+def stitch(take_layer: Path, chunks: Sequence[Path], start: int, end: int, frame_rate: float,
+           stamp: Mapping[str, Any], temp_mark: str) -> list[Path]:
+    """``UsdUtils.StitchClips`` of ``chunks`` (in frame order, all in ``take_layer``'s folder) into ``take_layer``,
+    its ``.topology.usda`` and ``.manifest.usda``, each written atomically; returns the three paths.
+
+    StitchClips writes its three layers itself, so it runs in a private folder beside the take
+    (``.stitch<temp_mark>...``, removed afterwards, or by the next bake if this process dies); the layers are then
+    exported to their final names (topology and manifest first, ``<take>.usda`` last) with the clip paths made
+    relative (``./<chunk>``). ``stamp`` is the take layer's ``customLayerData["posable"]``.
+    """
+    from pxr import Sdf, UsdUtils
+
+    from pipeline.asset import atomic_path
+
+    folder = take_layer.parent
+    for c in chunks:
+        if c.parent.resolve() != folder.resolve():
+            raise ValueError(f"{c}: chunks must be in {folder}")
+    scratch = folder / f".stitch{temp_mark}{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    scratch.mkdir(parents=True)
+    try:
+        result = Sdf.Layer.CreateNew(str(scratch / take_layer.name))
+        ok = UsdUtils.StitchClips(result, [str(c.resolve()) for c in chunks], Sdf.Path(CLIP_ROOT),
+                                  startFrame=float(start), endFrame=float(end),
+                                  interpolateMissingClipValues=False, clipSet=CLIP_SET)
+        if not ok:
+            raise OSError(f"{take_layer}: UsdUtils.StitchClips failed")
+        stem = take_layer.name[: -len(take_layer.suffix)]
+        topology = Sdf.Layer.FindOrOpen(str(scratch / f"{stem}.topology.usda"))
+        manifest = Sdf.Layer.FindOrOpen(str(scratch / f"{stem}.manifest.usda"))
+        spec = result.GetPrimAtPath(CLIP_ROOT)
+        clips = {k: dict(v) for k, v in dict(spec.GetInfo("clips")).items()}
+        clips[CLIP_SET]["assetPaths"] = Sdf.AssetPathArray([f"./{c.name}" for c in chunks])
+        spec.SetInfo("clips", clips)
+        _root_metadata(result, frame_rate, start, end)
+        result.customLayerData = {"posable": dict(stamp)}
+        for layer in (topology, manifest):  # the topology copies the first chunk's header: not its stamp
+            layer.customLayerData = {"posable": dict(stamp)}
+            layer.pseudoRoot.SetInfo("metersPerUnit", 1.0)
+            layer.pseudoRoot.SetInfo("upAxis", "Y")
+        written = []
+        for layer, name in ((topology, f"{stem}.topology.usda"), (manifest, f"{stem}.manifest.usda"),
+                            (result, take_layer.name)):
+            with atomic_path(folder / name) as tmp:
+                if not layer.Export(str(tmp)):
+                    raise OSError(f"{folder / name}: USD could not write the layer")
+            written.append(folder / name)
+        return written
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def shot_layer(take: str, start: int, end: int, frame_rate: float, extent: NDArray[np.floating] | None) -> Any:
+    """``shot.usda`` as an anonymous ``Sdf.Layer`` (module docstring); ``extent (2, 3)``: the take's bounds over
+    every frame, authored as /Body's ``extentsHint``."""
+    from pxr import Gf, Sdf, UsdSkel, Vt
+
+    layer = Sdf.Layer.CreateAnonymous(".usda")
+    _root_metadata(layer, frame_rate, start, end)
+    layer.defaultPrim = ROOT.strip("/")
+    layer.subLayerPaths.append(f"./{take}.usda")
+    body = Sdf.PrimSpec(layer, ROOT.strip("/"), Sdf.SpecifierDef, "Xform")
+    body.referenceList.Prepend(Sdf.Reference(ASSET_FROM_TAKE))
+    if extent is not None:
+        e = np.asarray(extent, dtype=np.float32)
+        hint = Sdf.AttributeSpec(body, "extentsHint", Sdf.ValueTypeNames.Float3Array)
+        hint.default = Vt.Vec3fArray([Gf.Vec3f(*e[0].tolist()), Gf.Vec3f(*e[1].tolist())])
+    rig = Sdf.PrimSpec(body, "Rig", Sdf.SpecifierOver)
+    skel = Sdf.PrimSpec(rig, SKELETON.rsplit("/", 1)[1], Sdf.SpecifierOver)
+    source = Sdf.RelationshipSpec(skel, UsdSkel.Tokens.skelAnimationSource, custom=False)
+    source.targetPathList.explicitItems = [Sdf.Path(SHOT_ANIM)]
+    return layer
