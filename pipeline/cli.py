@@ -292,6 +292,24 @@ def cmd_bake(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    import json
+
+    from pipeline.report import write_report
+
+    metrics = None
+    if args.metrics:
+        path = Path(args.metrics)
+        try:
+            metrics = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(path, f"unreadable metrics: {exc}") from None
+    index = write_report(Path(args.asset), Path(args.out), Path(args.truth) if args.truth else None, metrics,
+                         Path(args.pictures) if args.pictures else None)
+    console.print(f"report: {index}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline.demo import run_demo
 
@@ -403,6 +421,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cage", action="store_true",
                    help="SOURCE is an asset: draw the scan --scan with the posed cage and its limit surface (Fig. 3)")
     p.add_argument("--out", required=True, metavar="PNG")
+
+    p = add("report", cmd_report, "Write a static HTML report of an asset (DIR/index.html and DIR/pictures/): the "
+                                  "session, each stage's tables, the figures against the truth and the paper's "
+                                  "pictures.")
+    p.add_argument("asset", metavar="ASSET", help="an asset folder made by 'posable build'")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder to write index.html and pictures/ into")
+    p.add_argument("--truth", metavar="DIR",
+                   help="a virtual session's truth folder (default: the session's truth/ when it has one); its "
+                        "figures are measured as by 'posable evaluate'")
+    p.add_argument("--metrics", metavar="JSON",
+                   help="figures already measured ('posable evaluate --json FILE') instead of measuring them again")
+    p.add_argument("--pictures", metavar="DIR",
+                   help="copy the pictures of DIR (e.g. the demo's) instead of drawing them")
 
     p = add("compose", cmd_compose, "Compose the delivered USD asset: pose variants baked by k-NN blending "
                                     "(asset.usda, payload.usdc, poses/).")

@@ -1,7 +1,9 @@
 """``posable demo``: the newcomer's first run, on the built-in virtual subject.
 
-Writes into ``OUT/``: ``session/`` (a quick virtual session), ``asset/`` (every stage that
-exists so far) and ``pictures/``. Each step prints what it did; the end prints the paths.
+Writes into ``OUT/``: ``session/`` (a quick virtual session), ``asset/`` (every stage, the composed
+``asset.usda`` and a bake of the session's motion take into ``anim/<take>/shot.usda``), ``metrics.json``,
+``pictures/`` and ``report/index.html``. Each step prints what it did; the end prints the metrics table
+and the paths.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.asset import open_asset, write_text_atomically
+from pipeline.bake import BakeOptions, bake
 from pipeline.body_pictures import body_pictures
 from pipeline.build import build
 from pipeline.cage_pictures import cage_picture
@@ -24,7 +27,9 @@ from pipeline.formats.images import write_png
 from pipeline.pictures import session_pictures
 from pipeline.report import write_report
 from pipeline.session import load_session
+from pipeline.synth.motion import TAKE
 from pipeline.synth.session import synthesize
+from pipeline.take_pictures import take_contact_sheet
 
 
 def run_demo(out: Path, workers: int | str | None = "auto", console: Console | None = None) -> dict[str, Path]:
@@ -50,6 +55,11 @@ def run_demo(out: Path, workers: int | str | None = "auto", console: Console | N
         timings.add_row(report.stage, report.summary, f"{report.seconds:.1f}")
 
     step = time.perf_counter()
+    console.rule(f"[bold]bake the motion take {TAKE} (BVH, retargeted)")
+    baked = bake(asset, session / "motion" / f"{TAKE}.bvh", BakeOptions(TAKE), make_executor(workers))
+    timings.add_row("bake", f"{len(baked.chunks)} chunks -> anim/{TAKE}/shot.usda", f"{time.perf_counter() - step:.1f}")
+
+    step = time.perf_counter()
     console.rule("[bold]evaluate against the truth")
     layout, _ = open_asset(asset)
     metrics = evaluate(layout, load_session(session), session / "truth")
@@ -62,6 +72,8 @@ def run_demo(out: Path, workers: int | str | None = "auto", console: Console | N
     if layout.cage_layer.is_file():
         write_png(pictures / "cage.png", cage_picture(asset, "reference", "front", 900))
         written.append(pictures / "cage.png")
+    write_png(pictures / f"take_{TAKE}.png", take_contact_sheet(asset, TAKE))
+    written.append(pictures / f"take_{TAKE}.png")
     if layout.examples_layer.is_file():
         written += displacement_pictures(asset, pictures)
         written += body_pictures(asset, pictures, session / "truth")
@@ -74,7 +86,8 @@ def run_demo(out: Path, workers: int | str | None = "auto", console: Console | N
 
     console.print(timings)
     console.print(metrics_table(metrics))
-    console.print(f"session:  {session}\nasset:    {asset / 'asset.usda'}\nmetrics:  {out / 'metrics.json'}\n"
+    console.print(f"session:  {session}\nasset:    {asset / 'asset.usda'}\n"
+                  f"shot:     {asset / 'anim' / TAKE / 'shot.usda'}\nmetrics:  {out / 'metrics.json'}\n"
                   f"pictures: {pictures}\nreport:   {report}")
     return {"session": session, "asset": asset, "pictures": pictures, "metrics": out / "metrics.json",
             "report": report}
