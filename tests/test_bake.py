@@ -28,13 +28,12 @@ ATLAS_LEVEL = 3
 
 
 @pytest.fixture(scope="module")
-def asset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def asset(small_session: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     from pipeline.build import build
     from pipeline.stages.template import TemplateConfig
-    from pipeline.synth.session import synthesize
 
     root = tmp_path_factory.mktemp("bake")
-    synthesize(root / "session", "quick", seed=0, only=SCANS)
+    shutil.copytree(small_session, root / "session")  # the tests expect the session beside the asset
     build(root / "session", root / "asset", stages=("ingest", "markers", "solve", "template", "displace", "compose"),
           configs={"template": TemplateConfig(atlas_level=ATLAS_LEVEL)})
     return root / "asset"

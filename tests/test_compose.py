@@ -10,27 +10,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SMALL_SCANS
 
 from pipeline.asset import AssetLayout
-from pipeline.build import StageContext, build, run_stage
+from pipeline.build import StageContext, run_stage
 from pipeline.executor import make_executor
 from pipeline.session import load_session
 from pipeline.stages.compose import ComposeConfig
 
 REPO = Path(__file__).resolve().parents[1]
 BLENDER = REPO / ".venv-blender" / "bin" / "python"
-SCANS = ("arm_05", "shoulder_03", "torso_04")
+SCANS = SMALL_SCANS
 
 
 @pytest.fixture(scope="module")
-def asset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from pipeline.synth.session import synthesize
-
-    root = tmp_path_factory.mktemp("compose")
-    synthesize(root / "session", "quick", seed=0, only=SCANS)
-    build(root / "session", root / "asset", stages=("ingest", "markers", "solve", "template", "displace",
-                                                     "compose"))
-    return root / "asset"
+def asset(composed_asset: Path) -> Path:
+    return composed_asset
 
 
 def _open(path: Path, variant: str | None = None):

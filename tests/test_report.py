@@ -90,15 +90,8 @@ def screenshot(index: Path, png: Path, profile: Path, size: tuple[int, int] = (1
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from pipeline.build import build
-    from pipeline.synth.session import synthesize
-
-    root = tmp_path_factory.mktemp("report")
-    synthesize(root / "session", "quick", seed=0, only=SCANS)
-    build(root / "session", root / "asset", stages=("ingest", "markers", "solve", "template", "displace",
-                                                     "compose"))
-    return root
+def built(composed_asset: Path) -> Path:
+    return composed_asset.parent
 
 
 @pytest.fixture(scope="module")
