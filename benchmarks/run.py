@@ -23,7 +23,7 @@ from pipeline import __version__
 
 RESULTS = Path(__file__).resolve().parent / "results.json"
 BENCHMARKS = ("bench_scans", "bench_subdivision", "bench_solve", "bench_displace", "bench_posespace_weights",
-              "bench_posespace", "bench_bake")
+              "bench_posespace", "bench_compose", "bench_bake")
 """In order: ``bench_scans`` makes the paper session in the work folder that later benchmarks build on."""
 
 

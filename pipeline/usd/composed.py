@@ -23,8 +23,11 @@ Layers and prim tree (ARCHITECTURE §3, compose; notes/usd-26.11.md §4)::
     poses/<pose>.exr    the pose's blended displacement atlas (pipeline.formats.exr), the source of truth
     poses/<pose>.tex.exr  its tiled MIP-mapped copy for renderers (channel Y), what the material reads
 
-Why per-pose layers: a stage opens only the selected variant's layer, so a body with a hundred poses opens as
-fast as one with one, and a new pose adds one file. Points are only authored inside the variants (in pose layers),
+Why per-pose layers: a new or re-baked pose writes one file (compose skips poses whose layer is current, so a
+rerun after a crash resumes), and a stage opens only the selected variant's layer. Opening is not faster than
+one flat crate layer holding every pose (crate reads arrays lazily: 13 ms against 0.5 ms on the quick asset,
+``make bench`` ``compose.open_seconds``); the layout is for writing incrementally, not for reading.
+Points are only authored inside the variants (in pose layers),
 never on the base prim, which would win over every variant (notes §0.4). Every path is anchored and relative, so
 the folder can move. ``metersPerUnit = 1``, ``upAxis = "Y"`` on every layer.
 """
