@@ -1,19 +1,28 @@
 """Posable-body throughput at level 5 on one core, against UsdSkel's C++ skinning of as many points.
 
 ``PosableBody.evaluate`` (one pose per call) and ``PosableBody.evaluate_many`` (batches) of the quick asset's
-k-NN body at level 5 (all of eq. 1-2: skinning the cage, the limit surface and its normals, the pose weights,
-the weighted displacement maps, the gather to vertex order), in float64 and float32; and, in the same process,
-``UsdSkel.BakeSkinning`` of a linear-blend-skinned mesh with the same number of points (the level-5 samples in
-the bind pose, each skinned to the four joints that move its cage neighbourhood most), baking the same poses as
-time samples in memory. Everything runs in a child process limited to one CPU (``sched_setaffinity``,
-``OPENBLAS_NUM_THREADS=1``, ``Work.SetConcurrencyLimit(1)``) and is timed in that process's CPU time, the best
-of repeated calls (the development machine is shared: wall time measures the neighbours too).
+k-NN body at level 5 (all of eq. 1-2: skinning the cage, the pose weights, the limit surface and its normals,
+the weighted displacement maps, the result in vertex order), in float64 and float32, with the default compiled
+engine (``engine="numba"``, :mod:`pipeline.core.surfacekernels`) and, as the baseline in the same process, the
+numpy reference engine (``engine="numpy"``); and ``UsdSkel.BakeSkinning`` of a linear-blend-skinned mesh with
+the same number of points (the level-5 samples in the bind pose, each skinned to the four joints that move its
+cage neighbourhood most), baking the same poses as time samples in memory. Everything runs in a child process
+limited to one CPU (``sched_setaffinity``, ``OPENBLAS_NUM_THREADS=1``, ``Work.SetConcurrencyLimit(1)``) and is
+timed in that process's CPU time, the best of repeated calls (the development machine is shared: wall time
+measures the neighbours too).
+
+The compiled kernels are compiled on their first call (or loaded from numba's on-disk cache): each body is
+warmed up with one ``evaluate`` and one ``evaluate_many`` before anything is timed, so the figures exclude
+compilation (``compile_excluded``); ``first_call_seconds`` is what that warm-up took.
 
     .venv/bin/python -m benchmarks.bench_posespace [WORK]    # prints the result as JSON
 
 ``run(work)`` takes the first built asset under ``work`` (``*/asset/examples.usda``), or synthesises the quick
 session into ``work/quick`` and builds it. Returns ``poses_per_second`` (float64, batched), ``ratio_vs_usdskel``
-(that over UsdSkel's poses per second), ``poses_per_second_single``, the float32 figures, UsdSkel's, and details.
+(that over UsdSkel's poses per second), ``poses_per_second_single``, the float32 figures,
+``usdskel_lbs_poses_per_second`` (also as ``usdskel_poses_per_second``), the numpy engine's figures
+(``numpy_engine``), the speed-ups over it and the largest differences to it and (float32) to float64, in metres,
+over the 64 poses, and details.
 """
 
 from __future__ import annotations
@@ -140,28 +149,50 @@ def measure(asset: Path, seconds: float = 2.0) -> dict:
     """The figures, measured in this process (meant to run on one CPU: see :func:`run`)."""
     from pxr import Gf, UsdSkel, Work
 
-    from pipeline.body import PosableBody, stack_poses
+    from pipeline.body import PosableBody, read_body_data, stack_poses
 
     Work.SetConcurrencyLimit(1)
-    out: dict = {"level": LEVEL, "poses": POSES, "batch": BATCH}
+    out: dict = {"level": LEVEL, "poses": POSES, "batch": BATCH, "engine": "numba", "compile_excluded": True,
+                 "numpy_engine": {}}
+    data = read_body_data(asset)
     for dtype in (np.float64, np.float32):
-        t0 = time.perf_counter()
-        body = PosableBody.load(asset, level=LEVEL, dtype=dtype)
-        poses = _poses(body, POSES)
-        body.evaluate(poses.scan(0))  # builds and caches the level's operators
-        build = time.perf_counter() - t0
-        counter = itertools.count()
-        batches = [stack_poses([poses.scan(j) for j in range(b, b + BATCH)]) for b in range(0, POSES, BATCH)]
-        single, batched = _rates([
-            (lambda body=body, poses=poses, c=counter: body.evaluate(poses.scan(next(c) % POSES)), 1),
-            (lambda body=body, batches=batches, c=counter: body.evaluate_many(batches[next(c) % len(batches)]),
-             BATCH)], 2.0 * seconds)
         name = np.dtype(dtype).name
-        out[name] = {"poses_per_second_single": single, "poses_per_second_batched": batched,
-                     "build_seconds": build}
-        out["n_points"] = body.sample_count(LEVEL)
-        out["n_cage_points"] = len(body.cage_points)
-        out["method"], out["k"] = body.method, body.k
+        for engine in ("numba", "numpy"):
+            t0 = time.perf_counter()
+            body = PosableBody.from_data(data, level=LEVEL, dtype=dtype, engine=engine)
+            poses = _poses(body, POSES)
+            body.faces(LEVEL)  # builds and caches the level's operators (the asset's data is read once)
+            build = time.perf_counter() - t0
+            batches = [stack_poses([poses.scan(j) for j in range(b, b + BATCH)]) for b in range(0, POSES, BATCH)]
+            t0 = time.perf_counter()
+            body.evaluate(poses.scan(0))  # the warm-up: compiles the kernels (or loads them from the cache)
+            body.evaluate_many(batches[0])
+            first = time.perf_counter() - t0
+            counter = itertools.count()
+            single, batched = _rates([
+                (lambda body=body, poses=poses, c=counter: body.evaluate(poses.scan(next(c) % POSES)), 1),
+                (lambda body=body, batches=batches, c=counter: body.evaluate_many(batches[next(c) % len(batches)]),
+                 BATCH)], (2.0 if engine == "numba" else 1.0) * seconds)
+            figures = {"poses_per_second_single": single, "poses_per_second_batched": batched,
+                       "build_seconds": build, "first_call_seconds": first}
+            if engine == "numba":
+                out[name] = figures
+                out["n_points"] = body.sample_count(LEVEL)
+                out["n_cage_points"] = len(body.cage_points)
+                out["method"], out["k"] = body.method, body.k
+                fast = body
+            else:
+                out["numpy_engine"][name] = figures
+                worst = max(float(np.abs(fast.evaluate_many(b).astype(np.float64) - body.evaluate_many(b)).max())
+                            for b in batches)
+                out[name]["max_difference_to_numpy_m"] = worst
+                if name == "float64":
+                    exact = [fast.evaluate_many(b) for b in batches]
+                else:
+                    out[name]["max_difference_to_float64_m"] = max(
+                        float(np.abs(fast.evaluate_many(b).astype(np.float64) - x).max())
+                        for b, x in zip(batches, exact, strict=True))
+        body = fast
     rates = []
     for _ in range(5):
         _stage, root, mesh, n = _usdskel_stage(body, poses, LEVEL)  # the stage must stay alive
@@ -170,7 +201,7 @@ def measure(asset: Path, seconds: float = 2.0) -> dict:
         rates.append(POSES / (time.process_time() - t0))
         if not ok or len(mesh.GetPointsAttr().GetTimeSamples()) != POSES:
             raise RuntimeError("UsdSkel.BakeSkinning did not bake every pose")
-    out["usdskel_poses_per_second"] = max(rates)
+    out["usdskel_poses_per_second"] = out["usdskel_lbs_poses_per_second"] = max(rates)
     out["usdskel_points"] = n
     f64, f32 = out["float64"], out["float32"]
     out["poses_per_second"] = f64["poses_per_second_batched"]
@@ -181,6 +212,12 @@ def measure(asset: Path, seconds: float = 2.0) -> dict:
     out["ratio_vs_usdskel"] = out["poses_per_second"] / usd
     out["ratio_single_vs_usdskel"] = out["poses_per_second_single"] / usd
     out["ratio_float32_vs_usdskel"] = out["poses_per_second_float32"] / usd
+    out["ratio_float32_single_vs_usdskel"] = out["poses_per_second_float32_single"] / usd
+    for name in ("float64", "float32"):
+        ref = out["numpy_engine"][name]
+        for kind in ("single", "batched"):
+            out[name][f"speedup_{kind}_vs_numpy"] = (out[name][f"poses_per_second_{kind}"]
+                                                    / ref[f"poses_per_second_{kind}"])
     return out
 
 

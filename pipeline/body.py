@@ -62,16 +62,22 @@ their level-``k + 1`` children (B-splines again where regular); the faces left a
 open boundary use their rows of ``Subdivision.limit_matrix``/``tangent_matrices`` as small dense blocks. The
 result is checked against ``Subdivision.limit`` when built (1e-9 relative). Normals, the displacement (stored
 per group and chunk, pre-multiplied by the blend weights) and ``T + d n`` follow in cache-sized chunks, then one
-gather to vertex order. ``dtype=np.float32`` halves the memory traffic (positions to ~1e-7 relative: what USD
-stores anyway). docs/posable-body.md has the timings.
+gather to vertex order (``engine="numpy"``, the reference). The default ``engine="numba"`` does all of it in
+one compiled pass over the patches (:mod:`pipeline.core.surfacekernels`): per patch the positions and tangents
+separably, the normal, the displacement summed from the examples' rows (zero pose weights skipped) and
+``T + d n``, written straight to the vertices the patch owns; the posed cage and the k-NN weights are compiled
+too. ``dtype=np.float32`` halves the memory traffic (positions to ~3e-7 m of float64: what USD stores
+anyway). docs/posable-body.md has the timings.
 
-Units: metres, radians. Pure numpy/scipy except :func:`read_body_data` (USD, EXR).
+Units: metres, radians. Pure numpy/scipy and numba (the compiled kernels, cached on disk after the first
+call) except :func:`read_body_data` (USD, EXR).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from math import isqrt
 from pathlib import Path
 from typing import Any
 
@@ -80,6 +86,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.core import posespace as ps
+from pipeline.core import surfacekernels as sk
 from pipeline.core.cage import influence_matrix, mirror_sample_map, skinning_transforms
 from pipeline.core.kinematics import Kinematics, Poses
 from pipeline.core.kinematics import frames as kinematic_frames
@@ -103,6 +110,9 @@ DEFAULT_BLEND_WIDTH = 0.05
 """Metres along the surface: the width ``x`` of eq. 6's cosine ramp."""
 DEFAULT_BASE_LEVEL = 1
 """The level whose faces are the patches of :class:`PatchSurface`."""
+ENGINES = ("numba", "numpy")
+"""How :class:`PatchSurface` evaluates: compiled kernels (:mod:`pipeline.core.surfacekernels`, the default) or
+numpy's batched products and element-wise passes (the reference)."""
 
 BONES: Mapping[str, tuple[str, bool]] = {
     "clavicle": ("shoulder", True),
@@ -503,6 +513,69 @@ class _PatchSet:
     kron: Array | None = None
     support: IntArray | None = None
     weights: Array | None = None
+    support_count: IntArray | None = None
+
+
+@dataclass(frozen=True)
+class PatchRows:
+    """Displacement rows in a :class:`PatchSurface`'s patch layout, per group ``g``: ``group_count[g]`` rows
+    (examples) of ``group_stride[g]`` samples each, the patch-layout samples ``columns[g]`` (whole patches),
+    starting at ``rows[group_offset[g]]`` (one flat array, the surface's dtype); per patch ``i`` the groups
+    that touch it, ``part_ptr[i]:part_ptr[i + 1]`` into ``part_group`` and ``part_col`` (the column of the
+    patch's first sample in its group's rows). The displacement is ``base + sum_g w_g @ rows_g`` at
+    ``columns[g]`` for pose weights ``w_g (F, group_count[g])``."""
+
+    part_ptr: IntArray
+    part_group: IntArray
+    part_col: IntArray
+    group_offset: IntArray
+    group_stride: IntArray
+    group_count: IntArray
+    rows: Array
+    columns: tuple[IntArray, ...]
+
+    @classmethod
+    def empty(cls, n_patches: int, dtype: Any) -> PatchRows:
+        """No groups."""
+        none = np.zeros(0, dtype=np.int64)
+        return cls(np.zeros(n_patches + 1, dtype=np.int64), none, none, none, none, none,
+                   np.zeros(0, dtype=dtype), ())
+
+    @classmethod
+    def build(cls, surface: PatchSurface, touched: Sequence[NDArray[np.bool_]], values: Any, dtype: Any) -> PatchRows:
+        """``touched[g] (P,)``: the patches whose samples group ``g`` changes; ``values(g, columns)``: its rows
+        ``(E_g, len(columns))`` at those patch-layout samples."""
+        first, size = surface.patch_first, surface.patch_rows
+        parts, blocks, offsets, strides, counts, columns = [], [], [], [], [], []
+        offset = 0
+        for g, mask in enumerate(touched):
+            patches = np.flatnonzero(mask)
+            cols = (np.concatenate([np.arange(first[i], first[i] + size[i]) for i in patches]) if len(patches)
+                    else np.zeros(0, dtype=np.int64))
+            block = np.ascontiguousarray(values(g, cols), dtype=dtype)
+            starts = np.concatenate([[0], np.cumsum(size[patches])[:-1]]).astype(np.int64)
+            parts += [(int(i), g, int(c)) for i, c in zip(patches, starts, strict=True)]
+            blocks.append(block.ravel())
+            offsets.append(offset)
+            strides.append(len(cols))
+            counts.append(block.shape[0])
+            columns.append(cols)
+            offset += block.size
+        parts.sort(key=lambda t: t[0])  # stable: groups in order within a patch
+        patch = np.array([t[0] for t in parts], dtype=np.int64)
+        ptr = np.searchsorted(patch, np.arange(len(first) + 1)).astype(np.int64)
+        return cls(ptr, np.array([t[1] for t in parts], dtype=np.int64), np.array([t[2] for t in parts],
+                                                                                   dtype=np.int64),
+                   np.array(offsets, dtype=np.int64), np.array(strides, dtype=np.int64),
+                   np.array(counts, dtype=np.int64),
+                   np.ascontiguousarray(np.concatenate(blocks) if blocks else np.zeros(0), dtype=dtype),
+                   tuple(columns))
+
+    def group(self, g: int) -> Array:
+        """``(group_count[g], group_stride[g])`` the rows of group ``g`` (a view)."""
+        o = int(self.group_offset[g])
+        return self.rows[o:o + int(self.group_count[g]) * int(self.group_stride[g])].reshape(
+            int(self.group_count[g]), int(self.group_stride[g]))
 
 
 class PatchSurface:
@@ -515,17 +588,28 @@ class PatchSurface:
     irregular face is split into its four children at level ``j + 1``, down to ``max_level`` (``k + 1`` by
     default), where the faces still irregular (at an extraordinary vertex or the open boundary) use their rows of
     the limit and tangent operators as small dense blocks. ``dtype``: float64 (to rounding of the sparse
-    operators) or float32. ``chunk``: patches per block of the element-wise work (cache-sized). ``order``: a sort
-    key per control face, so that a caller can keep faces that share data in the same chunks.
+    operators) or float32. ``order``: a sort key per control face, so that a caller can keep faces that share
+    data together.
+
+    ``engine`` (:data:`ENGINES`): ``"numba"`` evaluates patch by patch in one compiled pass
+    (:mod:`pipeline.core.surfacekernels`, :meth:`run`: positions, tangents, normal and ``T + d n`` of a patch in
+    registers and small buffers, each vertex written once by the patch that owns it); ``"numpy"`` is the
+    reference: all regular patches of a level in one BLAS product per ``chunk`` patches, then numpy's
+    element-wise passes over the chunk and one gather to vertex order. Both agree to rounding (1e-15 m in
+    float64). Patches of more than 65 x 65 samples (``L - k > 6``) use numpy.
 
     The *patch layout* (``M`` samples) lists each patch's grid in turn; :attr:`patch_vertex` ``(M,)`` is the
-    vertex at each position, :attr:`take` ``(N,)`` a position of each vertex, :attr:`chunks` the ``(lo, hi)``
-    sample ranges worked on together. Checked against ``Subdivision.limit`` when built.
+    vertex at each position, :attr:`take` ``(N,)`` a position of each vertex (the first), :attr:`patch_first`
+    and :attr:`patch_rows` ``(P,)`` each patch's first sample and sample count, :attr:`chunks` the numpy
+    engine's ``(lo, hi)`` sample ranges. Checked against ``Subdivision.limit`` when built (with its engine).
     """
 
     def __init__(self, subdivision: Subdivision, level: int, base_level: int = DEFAULT_BASE_LEVEL,
                  dtype: type = np.float64, chunk: int = 40, order: ArrayLike | None = None,
-                 max_level: int | None = None) -> None:
+                 max_level: int | None = None, engine: str = "numba") -> None:
+        if engine not in ENGINES:
+            raise ValueError(f"engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
+        self.engine = engine
         sd = subdivision
         if not sd.all_quads:
             raise ValueError("subdivision: PatchSurface needs an all-quad cage")
@@ -593,7 +677,8 @@ class PatchSurface:
             for i, (sup, block) in enumerate(zip(supports, blocks, strict=True)):
                 support_arr[i, :len(sup)] = sup
                 weights[i, :len(sup)] = block.T
-            sets.append(_PatchSet(j, size * size, False, first, len(rest), support=support_arr, weights=weights))
+            sets.append(_PatchSet(j, size * size, False, first, len(rest), support=support_arr, weights=weights,
+                                  support_count=np.array([len(x) for x in supports], dtype=np.int64)))
             layout.append(rows.reshape(-1))
             first += len(rest)
         self.sets = tuple(sets)
@@ -612,7 +697,78 @@ class PatchSurface:
                 offset += (hi - lo) * ps_.rows
         self.chunks = [(o, o + (hi - lo) * st.rows) for st, lo, hi, o in self._work]
         self.n_regular = sum(st.count for st in self.sets if st.regular)
+        starts = np.cumsum([0] + [st.count * st.rows for st in self.sets])
+        self.patch_first = np.concatenate([starts[i] + st.rows * np.arange(st.count, dtype=np.int64)
+                                           for i, st in enumerate(self.sets)])  # (P,) each patch's first sample
+        self.patch_rows = np.concatenate([np.full(st.count, st.rows, dtype=np.int64) for st in self.sets])
+        side = max(isqrt(st.rows) for st in self.sets)
+        if self.engine == "numba" and (side > sk.HS or side * side > sk.RS):
+            self.engine = "numpy"  # patches larger than the kernels' buffers (2^(L - k) > 64)
+        self._kernel = self._kernel_layout()
+        self._probe = np.zeros(1, dtype=self.dtype)
+        self._empty2 = np.zeros((1, 0), dtype=self.dtype)
+        self._empty3 = np.zeros((1, 0, 3), dtype=self.dtype)
+        self._no_rows = PatchRows.empty(self.n_patches, self.dtype)
         self._check(sd)
+
+    def _kernel_layout(self) -> dict[str, Any]:
+        """The arrays of :func:`pipeline.core.surfacekernels.evaluate_patches` (its docstring): the level points
+        (the refinement rows that the B-spline patches read, restricted to those), the patches, the bases."""
+        rows, grids, offset = [], [], self.n_points
+        for j, r in self.refine.items():
+            sets = [st for st in self.sets if st.regular and st.level == j]
+            used = np.unique(np.concatenate([st.grid.ravel() for st in sets]))
+            rows.append(r[used])
+            for st in sets:
+                grids.append(offset + np.searchsorted(used, st.grid))
+            offset += len(used)
+        refine = sp.csr_matrix(sp.vstack(rows, format="csr") if rows else sp.csr_matrix((0, self.n_points)))
+        refine.sort_indices()
+        kinds, items, sizes = [], [], []
+        support_ptr, supports, dense_ptr, dense = [0], [], [0], []
+        n_grid = 0
+        for st in self.sets:
+            side = isqrt(st.rows)
+            sizes.append(np.full(st.count, side, dtype=np.int64))
+            kinds.append(np.full(st.count, 0 if st.regular else 1, dtype=np.int64))
+            if st.regular:
+                items.append(n_grid + np.arange(st.count, dtype=np.int64))
+                n_grid += st.count
+                continue
+            items.append(len(support_ptr) - 1 + np.arange(st.count, dtype=np.int64))
+            for i in range(st.count):
+                k = int(st.support_count[i])
+                supports.append(st.support[i, :k])
+                support_ptr.append(support_ptr[-1] + k)
+                dense.append(st.weights[i, :k].ravel())
+                dense_ptr.append(dense_ptr[-1] + dense[-1].size)
+        s_max = int(max(np.concatenate(sizes))) if sizes else 1
+        bases = np.zeros((s_max + 1, 2, s_max, 4), dtype=self.dtype)
+        for side in np.unique(np.concatenate(sizes)) if sizes else ():
+            basis, deriv = _bspline(int(side) - 1)
+            bases[side, 0, :side], bases[side, 1, :side] = basis, deriv
+        dest = np.full(len(self.patch_vertex), -1, dtype=np.int64)
+        dest[self.take] = np.arange(self.n_verts)
+        box = np.zeros((self.n_patches, 4), dtype=np.int64)  # (a0, a1, b0, b1): the samples a patch owns
+        for i, (m0, rows) in enumerate(zip(self.patch_first, self.patch_rows, strict=True)):
+            side = isqrt(int(rows))
+            own = (dest[m0:m0 + rows] >= 0).reshape(side, side)
+            a, b = np.flatnonzero(own.any(axis=1)), np.flatnonzero(own.any(axis=0))
+            if len(a):
+                box[i] = a[0], a[-1] + 1, b[0], b[-1] + 1
+
+        def cat(parts: list[Array], dtype: Any) -> Array:
+            return np.ascontiguousarray(np.concatenate(parts) if parts else np.zeros(0), dtype=dtype)
+
+        return {
+            "refine": (np.asarray(refine.indptr, dtype=np.int64), np.asarray(refine.indices, dtype=np.int64),
+                       np.asarray(refine.data, dtype=np.float64)),
+            "kind": cat(kinds, np.int64), "first": np.ascontiguousarray(self.patch_first, dtype=np.int64),
+            "size": cat(sizes, np.int64), "box": box, "item": cat(items, np.int64), "bases": bases,
+            "grid": np.ascontiguousarray(np.concatenate(grids) if grids else np.zeros((0, 16)), dtype=np.int64),
+            "support_ptr": np.array(support_ptr, dtype=np.int64), "support": cat(supports, np.int64),
+            "dense_ptr": np.array(dense_ptr, dtype=np.int64), "dense": cat(dense, self.dtype), "dest": dest,
+        }
 
     def _check(self, sd: Subdivision) -> None:
         rng = np.random.default_rng(0)
@@ -640,8 +796,54 @@ class PatchSurface:
         levels = {j: np.ascontiguousarray((r @ p).T, dtype=self.dtype) for j, r in self.refine.items()}
         return np.ascontiguousarray(p.T, dtype=self.dtype), levels
 
+    def _cages(self, points: ArrayLike) -> Array:
+        p = np.asarray(points, dtype=np.float64)
+        if p.shape[-2:] != (self.n_points, 3) or p.ndim not in (2, 3):
+            raise ValueError(f"points: expected shape ({self.n_points}, 3), got {p.shape}")
+        return np.ascontiguousarray(p.reshape(-1, self.n_points, 3))
+
+    def run(self, cages: ArrayLike, mode: int, out: Array, normals: Array | None = None,
+            base: Array | None = None, rows: PatchRows | None = None, weights: Array | None = None) -> Array:
+        """The compiled evaluation (:func:`pipeline.core.surfacekernels.evaluate_patches`) of ``F`` poses into
+        ``out (F, N, 3)`` (C-contiguous, the surface's dtype), vertex order.
+
+        ``cages (F, C, 3)``: the control points; ``mode``: one of ``surfacekernels.MODE_*``; ``normals``: the
+        ``(F, N, 3)`` unit normals' output of ``MODE_NORMALS``; ``base (1 or F, M)``: the displacement in the
+        patch layout (``MODE_DISPLACED``), to which ``rows`` (:class:`PatchRows`) add ``weights (F, G, E)``
+        times their rows. Returns ``out``."""
+        k = self._kernel
+        p = self._cages(cages)
+        if out.shape != (len(p), self.n_verts, 3) or out.dtype != self.dtype or not out.flags.c_contiguous:
+            raise ValueError(f"out: expected a C-contiguous {self.dtype} array of shape {(len(p), self.n_verts, 3)}")
+        if normals is None:
+            normals = self._empty3
+        if base is None:
+            base = self._empty2
+        if rows is None:
+            rows, weights = self._no_rows, self._empty3
+        elif weights is None or weights.shape[:2] != (len(p), len(rows.group_count)):
+            raise ValueError("weights: expected (F, G, E) pose weights for the rows' groups")
+        pts = sk.level_points(p, *k["refine"], self._probe)
+        sk.evaluate_patches(out, normals, mode, pts, k["kind"], k["first"], k["size"], k["box"], k["item"],
+                            k["bases"], k["grid"], k["support_ptr"], k["support"], k["dense_ptr"], k["dense"],
+                            k["dest"], np.ascontiguousarray(base, dtype=self.dtype), rows.part_ptr, rows.part_group,
+                            rows.part_col, rows.group_offset, rows.group_stride, rows.group_count, rows.rows,
+                            np.ascontiguousarray(weights, dtype=self.dtype))
+        return out
+
     def limit(self, points: ArrayLike) -> tuple[Array, Array]:
         """``(positions (N, 3), unit normals (N, 3))`` of control points ``(C, 3)``, as ``Subdivision.limit``."""
+        if self.engine == "numpy":
+            return self._limit_numpy(points)
+        p = np.asarray(points, dtype=np.float64)
+        if p.shape != (self.n_points, 3):
+            raise ValueError(f"points: expected shape ({self.n_points}, 3), got {p.shape}")
+        out = np.empty((1, self.n_verts, 3), dtype=self.dtype)
+        nrm = np.empty_like(out)
+        self.run(p[None], sk.MODE_NORMALS, out, normals=nrm)
+        return out[0].astype(np.float64), nrm[0].astype(np.float64)
+
+    def _limit_numpy(self, points: ArrayLike) -> tuple[Array, Array]:
         p, levels = self._prepare(points)
         pos = np.empty((3, len(self.patch_vertex)), dtype=self.dtype)
         nrm = np.empty_like(pos)
@@ -655,20 +857,43 @@ class PatchSurface:
             nrm[:, a] = n.reshape(3, -1)
         return pos[:, self.take].T.astype(np.float64), nrm[:, self.take].T.astype(np.float64)
 
+    def _patch_displacement(self, displacement: ArrayLike | None, patch_layout: bool) -> Array | None:
+        if displacement is None:
+            return None
+        d = np.asarray(displacement, dtype=self.dtype)
+        n = len(self.patch_vertex) if patch_layout else self.n_verts
+        if d.shape != (n,):
+            raise ValueError(f"displacement: expected shape ({n},), got {d.shape}")
+        return d if patch_layout else d[self.patch_vertex]
+
     def displaced(self, points: ArrayLike, displacement: ArrayLike | None, patch_layout: bool = False,
                   out: Array | None = None) -> Array:
         """``(N, 3)`` positions ``T + d n`` (eq. 1) for control points ``(C, 3)`` and ``displacement`` metres along
         the unit normal, ``(N,)`` per vertex or ``(M,)`` in the patch layout (``patch_layout=True``); None gives
         the limit surface ``T`` alone, without computing normals. ``out``: an ``(N, 3)`` array to write into."""
+        if self.engine == "numpy":
+            return self._displaced_numpy(points, displacement, patch_layout, out)
+        p = self._cages(points)
+        if p.shape[0] != 1 or np.ndim(points) != 2:
+            raise ValueError(f"points: expected shape ({self.n_points}, 3), got {np.shape(points)}")
+        d = self._patch_displacement(displacement, patch_layout)
+        direct = out is not None and out.dtype == self.dtype and out.flags.c_contiguous
+        result = out[None] if direct else np.empty((1, self.n_verts, 3), dtype=self.dtype)
+        if d is None:
+            self.run(p, sk.MODE_POSITIONS, result)
+        else:
+            self.run(p, sk.MODE_DISPLACED, result, base=d[None])
+        if out is None:
+            return result[0]
+        if not direct:
+            out[...] = result[0]
+        return out
+
+    def _displaced_numpy(self, points: ArrayLike, displacement: ArrayLike | None, patch_layout: bool = False,
+                         out: Array | None = None) -> Array:
         p, levels = self._prepare(points)
         work = np.empty((3, len(self.patch_vertex)), dtype=self.dtype)
-        d_patch = None
-        if displacement is not None:
-            d = np.asarray(displacement, dtype=self.dtype)
-            n = len(self.patch_vertex) if patch_layout else self.n_verts
-            if d.shape != (n,):
-                raise ValueError(f"displacement: expected shape ({n},), got {d.shape}")
-            d_patch = d if patch_layout else d[self.patch_vertex]
+        d_patch = self._patch_displacement(displacement, patch_layout)
         for st, lo, hi, offset in self._work:
             y = self._blocks(st, lo, hi, p, levels)
             c = hi - lo
@@ -736,12 +961,12 @@ class _Rbf:
 @dataclass
 class _Plan:
     """The displacement of one blend at one level, in the surface's patch layout (``M`` samples): ``base (M,)``
-    (the reference's displacement, or 0), per chunk ``(lo, hi)`` of :attr:`PatchSurface.chunks` the groups that
-    touch it with their rows ``(E'_g, hi - lo)`` (blend weight times displacement, or times its change from
-    the reference), and per group the columns ``keep (E'_g,)`` of its pose weights that the rows stand for."""
+    (the reference's displacement, or 0), the groups' ``rows`` (:class:`PatchRows`: blend weight times
+    displacement, or times its change from the reference, on the patches where the blend weight is not 0), and
+    per group the columns ``keep (E'_g,)`` of its pose weights that the rows stand for."""
 
     base: Array
-    chunks: list[tuple[int, int, list[tuple[int, Array]]]]
+    rows: PatchRows
     keep: list[IntArray]
 
 
@@ -756,6 +981,7 @@ class _Level:
     atlas_index: IntArray  # (N,) the same point's vertex at the atlas level
     surface: PatchSurface | None = None
     weights: dict[str, Array] = field(default_factory=dict)  # blend -> (G, N)
+    static: Array | None = None  # (M,) the reference's displacement in the patch layout, surface dtype
     plans: dict[str, _Plan] = field(default_factory=dict)
 
 
@@ -775,13 +1001,17 @@ class PosableBody:
     place in pose space); :attr:`dropped` names them. ``rbf``: the ``(kernel, degree)`` of the cardinal RBFs
     (:func:`pipeline.core.posespace.cardinal_rbf`): Sloan et al.'s cubic with a linear term by default, which
     gives the large weights the paper reports on quaternion coordinates; ``("linear", 0)`` is tamer.
+    ``engine``: :class:`PatchSurface`'s (:data:`ENGINES`); with ``"numba"``, :meth:`evaluate` and
+    :meth:`evaluate_many` also skin the cage and compute the k-NN weights compiled (equal to
+    :meth:`posed_cages` and :meth:`pose_weights` to rounding); with ``"numpy"`` everything is the reference.
     """
 
     def __init__(self, data: BodyData, method: str = "knn", k: int = ps.DEFAULT_K, level: int | None = None, *,
                  blend: str = "delta", blend_width: float = DEFAULT_BLEND_WIDTH,
                  edits: Mapping[str, float] | None = None, girth: float | Mapping[str, float] | None = None,
                  dtype: type = np.float64, base_level: int = DEFAULT_BASE_LEVEL,
-                 drop_underdetermined: bool = True, rbf: tuple[str, int] = ("cubic", 1)) -> None:
+                 drop_underdetermined: bool = True, rbf: tuple[str, int] = ("cubic", 1),
+                 engine: str = "numba") -> None:
         if method not in METHODS:
             raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
         if blend not in BLENDS:
@@ -790,6 +1020,9 @@ class PosableBody:
             raise ValueError(f"k: expected a positive integer, got {k!r}")
         if not np.isfinite(blend_width) or blend_width <= 0:
             raise ValueError(f"blend_width: expected a positive width in metres, got {blend_width!r}")
+        if engine not in ENGINES:
+            raise ValueError(f"engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
+        self.engine = engine
         self.data = data
         self.method, self.k, self.blend, self.blend_width = method, int(k), blend, float(blend_width)
         self.dtype, self.base_level = np.dtype(dtype), int(base_level)
@@ -811,6 +1044,7 @@ class PosableBody:
         self.groups = self._make_groups()
         self._geometries: dict[int, _Level] = {}
         self._rbf: dict[tuple[int, int], _Rbf] = {}
+        self._kernel_inputs: dict[str, Any] | None = None
 
     # -- construction ---------------------------------------------------------------------------------
 
@@ -831,7 +1065,8 @@ class PosableBody:
         """A new body with these edits (replacing this body's), sharing its data and options."""
         return PosableBody(self.data, self.method, self.k, self.level, blend=self.blend,
                            blend_width=self.blend_width, edits=edits, girth=girth, dtype=self.dtype,
-                           base_level=self.base_level, drop_underdetermined=self.drop_underdetermined, rbf=self.rbf)
+                           base_level=self.base_level, drop_underdetermined=self.drop_underdetermined, rbf=self.rbf,
+                           engine=self.engine)
 
     def _check_level(self, level: int) -> int:
         if isinstance(level, bool) or int(level) != level or not 0 <= level <= self.data.atlas_level:
@@ -901,7 +1136,8 @@ class PosableBody:
             grids = self.subdivision.face_grids(L)
             touched = self._group_weights(lv, self.blend)[:, grids.reshape(len(grids), -1)] > 0  # (G, F0, R)
             code = (touched.any(axis=2) * (2 ** np.arange(len(self.groups)))[:, None]).sum(axis=0)
-            lv.surface = PatchSurface(self.subdivision, L, self.base_level, self.dtype, order=code)
+            lv.surface = PatchSurface(self.subdivision, L, self.base_level, self.dtype, order=code,
+                                      engine=self.engine)
         return lv
 
     def _side_coordinate(self, lv: _Level) -> Array:
@@ -950,22 +1186,21 @@ class PosableBody:
         ref = lv.displacement[self._ref]
         keep = [np.flatnonzero(g.examples != self._ref) if blend == "delta" else np.arange(len(g.examples))
                 for g in self.groups]
-        chunks = []
-        for lo, hi in surface.chunks:
-            v = pv[lo:hi]
-            parts = []
-            for gi, g in enumerate(self.groups):
-                w = weights[gi, v]
-                if not (w > 0.0).any():
-                    continue
-                src = lv.mirror[v] if g.mirrored else v
-                d = lv.displacement[g.examples[keep[gi]]][:, src]
-                if blend == "delta":
-                    d = d - ref[src]
-                parts.append((gi, np.ascontiguousarray(w * d, dtype=self.dtype)))
-            chunks.append((lo, hi, parts))
+        touched = [np.logical_or.reduceat(weights[gi, pv] > 0.0, surface.patch_first) for gi in
+                   range(len(self.groups))]
+
+        def values(gi: int, cols: IntArray) -> Array:
+            g = self.groups[gi]
+            v = pv[cols]
+            src = lv.mirror[v] if g.mirrored else v
+            d = lv.displacement[g.examples[keep[gi]]][:, src]
+            if blend == "delta":
+                d = d - ref[src]
+            return weights[gi, v] * d
+
+        rows = PatchRows.build(surface, touched, values, self.dtype)
         base = (ref[pv] if blend == "delta" else np.zeros(len(pv))).astype(self.dtype)
-        plan = _Plan(base, chunks, keep)
+        plan = _Plan(base, rows, keep)
         lv.plans[blend] = plan
         return plan
 
@@ -1100,14 +1335,115 @@ class PosableBody:
         plan = self._plan(lv, self.blend)
         weights = [np.ascontiguousarray(w[:, keep], dtype=self.dtype)
                    for w, keep in zip(self.pose_weights(poses, method, exclude), plan.keep, strict=True)]
-        active = [bool(w.any()) for w in weights]  # a group at the reference pose changes nothing (delta)
         d = np.empty((len(poses), len(pv)), dtype=self.dtype)
         d[:] = plan.base
-        for lo, hi, parts in plan.chunks:
-            for gi, rows in parts:
-                if active[gi]:
-                    d[:, lo:hi] += weights[gi] @ rows
+        for gi, w in enumerate(weights):
+            if w.any():  # a group at the reference pose changes nothing (delta)
+                d[:, plan.rows.columns[gi]] += w @ plan.rows.group(gi)
         return d
+
+    def _pose_inputs(self) -> dict[str, Any]:
+        """The arrays of :func:`~pipeline.core.surfacekernels.pose_cages` and
+        :func:`~pipeline.core.surfacekernels.knn_pose_weights` (built once)."""
+        if self._kernel_inputs is not None:
+            return self._kernel_inputs
+        w = sp.csr_array(self._influences)
+        counts = np.diff(w.indptr)
+        rows = np.repeat(np.arange(w.shape[0]), counts)
+        padded = np.full((w.shape[0], max(1, int(counts.max(initial=0)))), -np.inf)
+        padded[rows, np.arange(len(w.data)) - w.indptr[rows]] = w.data
+        pivot = w.indices[w.indptr[:-1] + np.argmax(padded, axis=1)]  # as skinning.dual_quaternion chooses
+        names = list(self.data.joint_names)
+        g_count = len(self.groups)
+        e_max = max(len(g.examples) for g in self.groups) if self.groups else 1
+        quat_cols = np.full((g_count, 2), -1, dtype=np.int64)
+        angle_cols = np.full((g_count, 3), -1, dtype=np.int64)
+        quats = np.zeros((g_count, e_max, 2, 4))
+        angles = np.zeros((g_count, e_max, 3))
+        for gi, g in enumerate(self.groups):
+            spec = ps.DATASET_JOINTS[g.dataset]
+            side = "r" if g.mirrored else "l"
+            for cols, base in ((quat_cols, spec.quaternion), (angle_cols, spec.axis)):
+                for c, b in enumerate(base):
+                    cols[gi, c] = names.index(f"{side}_{b}" if spec.sided else b)
+            quats[gi, :len(g.examples), :len(spec.quaternion)] = g.features.quaternions
+            angles[gi, :len(g.examples), :len(spec.axis)] = g.features.angles
+        self._kernel_inputs = {
+            "cage": (np.ascontiguousarray(self.data.parents, dtype=np.int64),
+                     np.ascontiguousarray(self.kinematics.bone_translations, dtype=np.float64),
+                     np.ascontiguousarray(self.bind, dtype=np.float64),
+                     np.ascontiguousarray(self.cage_points, dtype=np.float64),
+                     np.ascontiguousarray(self.data.joint_indices, dtype=np.int64),
+                     np.ascontiguousarray(self.data.joint_weights, dtype=np.float64),
+                     np.ascontiguousarray(pivot, dtype=np.int64)),
+            "groups": (quat_cols, angle_cols, np.array([g.mirrored for g in self.groups], dtype=np.bool_),
+                       quats, angles, np.array([len(g.examples) for g in self.groups], dtype=np.int64)),
+        }
+        return self._kernel_inputs
+
+    def _kernel_poses(self, poses: Poses) -> tuple[Array, Array, Array]:
+        """The arrays of ``poses`` for the kernels, checked: ``rotations (F, J, 4)`` (finite, none zero),
+        ``angles (F, J)``, ``base_translation (F, 3)``."""
+        j_count = len(self.data.joint_names)
+        rot = np.ascontiguousarray(poses.rotations, dtype=np.float64)
+        ang = np.ascontiguousarray(poses.angles, dtype=np.float64)
+        base = np.ascontiguousarray(poses.base_translation, dtype=np.float64)
+        f_count = len(base)
+        if rot.shape != (f_count, j_count, 4) or ang.shape != (f_count, j_count) or base.shape != (f_count, 3):
+            raise ValueError(f"poses: expected rotations ({f_count}, {j_count}, 4), angles ({f_count}, {j_count}) "
+                             f"and base translations ({f_count}, 3), got {rot.shape}, {ang.shape}, {base.shape}")
+        if not (np.isfinite(rot).all() and np.isfinite(ang).all() and np.isfinite(base).all()):
+            raise ValueError("poses: expected finite rotations, angles and translations")
+        if (np.einsum("fjq,fjq->fj", rot, rot) == 0.0).any():
+            raise ValueError("poses: a zero quaternion is not a rotation")
+        return rot, ang, base
+
+    def _kernel_cages(self, poses: Poses) -> Array:
+        """``(F, C, 3)`` :meth:`posed_cages` compiled (:func:`~pipeline.core.surfacekernels.pose_cages`)."""
+        rot, _, base = self._kernel_poses(poses)
+        parents, bones, bind, points, joints, weights, pivot = self._pose_inputs()["cage"]
+        return sk.pose_cages(parents, bones, rot, base, bind, points, joints, weights, pivot)
+
+    def _kernel_weights(self, poses: Poses, method: str, exclude: str | None, keep: list[IntArray]) -> Array:
+        """``(F, G, E)`` the pose weights of :meth:`pose_weights` in the columns ``keep`` of each group, in the
+        body's dtype: compiled for ``"knn"`` and ``"nearest"``, through :meth:`pose_weights` otherwise."""
+        e_max = max(1, max((len(x) for x in keep), default=1))
+        out = np.zeros((len(poses), len(self.groups), e_max), dtype=self.dtype)
+        if method not in ("knn", "nearest"):
+            for gi, (w, cols) in enumerate(zip(self.pose_weights(poses, method, exclude), keep, strict=True)):
+                out[:, gi, :len(cols)] = w[:, cols]
+            return out
+        ex = -1 if exclude is None else self.examples.index(exclude)
+        if ex == self._ref:
+            raise ValueError(f"exclude: the reference scan {self.reference!r} anchors every data set")
+        rot, ang, _ = self._kernel_poses(poses)
+        excluded = np.array([int(np.flatnonzero(g.examples == ex)[0]) if ex in g.examples else -1
+                             for g in self.groups], dtype=np.int64)
+        columns = np.full((len(self.groups), e_max), -1, dtype=np.int64)
+        for gi, cols in enumerate(keep):
+            columns[gi, :len(cols)] = cols
+        quat_cols, angle_cols, mirrored, quats, angles, counts = self._pose_inputs()["groups"]
+        sk.knn_pose_weights(out, rot, ang, quat_cols, angle_cols, mirrored, quats, angles, counts, excluded, columns,
+                            1 if method == "nearest" else self.k)
+        return out
+
+    def _surface(self, lv: _Level, poses: Poses, method: str, exclude: str | None) -> Array:
+        """``(F, N, 3)`` eq. 1-2 for ``F`` poses in one compiled pass (:meth:`PatchSurface.run`): the cages and
+        the k-NN weights compiled too, the displacement summed patch by patch from the plan's rows."""
+        if method not in METHODS:
+            raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+        surface = lv.surface
+        cages = self._kernel_cages(poses)
+        out = np.empty((len(poses), surface.n_verts, 3), dtype=self.dtype)
+        if method == "template":
+            return surface.run(cages, sk.MODE_POSITIONS, out)
+        if method == "static":
+            if lv.static is None:
+                lv.static = np.ascontiguousarray(lv.displacement[self._ref][surface.patch_vertex], dtype=self.dtype)
+            return surface.run(cages, sk.MODE_DISPLACED, out, base=lv.static[None])
+        plan = self._plan(lv, self.blend)
+        weights = self._kernel_weights(poses, method, exclude, plan.keep)
+        return surface.run(cages, sk.MODE_DISPLACED, out, base=plan.base[None], rows=plan.rows, weights=weights)
 
     def displacement(self, poses: Poses, level: int | None = None, method: str | None = None,
                      exclude: str | None = None) -> Array:
@@ -1128,15 +1464,22 @@ class PosableBody:
         """
         pose = single_pose(pose)
         lv = self._level_data(level)
-        d = self._patch_displacement(lv, pose, self.method if method is None else method, exclude)
+        method = self.method if method is None else method
+        if lv.surface.engine == "numba":
+            return self._surface(lv, pose, method, exclude)[0]
+        d = self._patch_displacement(lv, pose, method, exclude)
         return lv.surface.displaced(self.posed_cage(pose), None if d is None else d[0], patch_layout=True)
 
     def evaluate_many(self, poses: Poses, level: int | None = None, *, method: str | None = None,
                       exclude: str | None = None) -> Array:
-        """``(F, N, 3)`` :meth:`evaluate` for ``F`` poses; the weights and displacements are computed for all
-        poses at once (one matrix product per group and chunk), the surfaces pose by pose."""
+        """``(F, N, 3)`` :meth:`evaluate` for ``F`` poses: the cages and the weights for all poses at once, then
+        one compiled pass over the patches that evaluates every pose on a patch in turn (numba; with the numpy
+        engine, the displacements of all poses in one product per group, the surfaces pose by pose)."""
         lv = self._level_data(level)
-        d = self._patch_displacement(lv, poses, self.method if method is None else method, exclude)
+        method = self.method if method is None else method
+        if lv.surface.engine == "numba":
+            return self._surface(lv, poses, method, exclude)
+        d = self._patch_displacement(lv, poses, method, exclude)
         cages = self.posed_cages(poses)
         out = np.empty((len(poses), lv.displacement.shape[1], 3), dtype=self.dtype)
         for i in range(len(poses)):

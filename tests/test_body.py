@@ -161,10 +161,11 @@ def direct_surface(body: PosableBody, pose: Poses, level: int, method: str = "kn
     return out
 
 
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
 @pytest.mark.parametrize("blend", ["delta", "paper"])
 @pytest.mark.parametrize("method", ["knn", "nearest"])
-def test_fast_evaluator_equals_direct_eq_1_2(data, blend, method):
-    body = PosableBody(data, blend=blend)
+def test_fast_evaluator_equals_direct_eq_1_2(data, blend, method, engine):
+    body = PosableBody(data, blend=blend, engine=engine)
     rng = np.random.default_rng(3)
     for pose in (random_pose(body, rng), body.example_pose("arm_2"), random_pose(body, rng, sides="r")):
         fast = body.evaluate(pose, method=method)
@@ -211,6 +212,125 @@ def test_patch_surface_matches_subdivision_limit(data, level, base_level):
         np.testing.assert_allclose(surface.displaced(points, d), ref_x + d[:, None] * ref_n, atol=tol * 10)
     if base_level <= level:
         assert PatchSurface(sd, level, base_level).n_regular > 0  # the B-spline path is exercised
+
+
+# ----------------------------------------------------------------------------------------------
+# The compiled engine (pipeline.core.surfacekernels) against the numpy reference
+
+
+@pytest.fixture(scope="module")
+def reference_body(data: BodyData) -> PosableBody:
+    return PosableBody(data, engine="numpy")
+
+
+def _test_poses(body: PosableBody, seed: int) -> Poses:
+    rng = np.random.default_rng(seed)
+    return stack_poses([random_pose(body, rng), body.example_pose("arm_2"), body.example_pose("torso_1"),
+                        random_pose(body, rng, sides="r"), body.rest_pose(), random_pose(body, rng, torso=False)])
+
+
+@pytest.mark.parametrize("blend", ["delta", "paper"])
+def test_numba_engine_equals_numpy_engine(data, blend):
+    """Every method and level, single and batched, with and without leave-one-out: 1e-12 m in float64."""
+    fast, ref = PosableBody(data, blend=blend), PosableBody(data, blend=blend, engine="numpy")
+    assert fast.engine == "numba" and ref.engine == "numpy"
+    poses = _test_poses(fast, 11)
+    for level in (1, 2):
+        for method in ("template", "static", "nearest", "knn", "rbf"):
+            many = fast.evaluate_many(poses, level, method=method)
+            np.testing.assert_allclose(many, ref.evaluate_many(poses, level, method=method), rtol=0, atol=1e-12)
+            for i in (0, 1, 3):
+                np.testing.assert_allclose(fast.evaluate(poses.scan(i), level, method=method),
+                                           ref.evaluate(poses.scan(i), level, method=method), rtol=0, atol=1e-12)
+                np.testing.assert_allclose(many[i], fast.evaluate(poses.scan(i), level, method=method), rtol=0,
+                                           atol=1e-12)
+    for method in ("nearest", "knn", "rbf"):
+        np.testing.assert_allclose(fast.evaluate_many(poses, method=method, exclude="shoulder_2"),
+                                   ref.evaluate_many(poses, method=method, exclude="shoulder_2"), rtol=0, atol=1e-12)
+    x, n = fast.template(poses.scan(0))
+    x_ref, n_ref = ref.template(poses.scan(0))
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(n, n_ref, rtol=0, atol=1e-10)
+
+
+def test_numba_float32_is_within_a_micrometre(data, reference_body):
+    """float32 arithmetic: within 1e-6 m of the float64 reference, and of the float32 numpy engine."""
+    fast = PosableBody(data, dtype=np.float32)
+    ref32 = PosableBody(data, dtype=np.float32, engine="numpy")
+    poses = _test_poses(fast, 12)
+    for method in ("static", "knn"):
+        many = fast.evaluate_many(poses, method=method)
+        assert many.dtype == np.float32
+        exact = reference_body.evaluate_many(poses, method=method)
+        assert np.abs(many.astype(np.float64) - exact).max() < 1e-6
+        assert np.abs(many.astype(np.float64) - ref32.evaluate_many(poses, method=method)).max() < 1e-6
+        single = fast.evaluate(poses.scan(3), method=method)
+        assert np.abs(single.astype(np.float64) - exact[3]).max() < 1e-6
+
+
+def test_compiled_cages_and_weights_equal_the_reference(data, body):
+    """The kernels' posed cages and k-NN weights are posed_cages and pose_weights to rounding, the weights
+    exactly one at each example (the great arc of a pose to itself stays exactly 0), also with edits."""
+    poses = _test_poses(body, 13)
+    for b in (body, body.edited({"forearm_length": 0.03}, girth={"arm": 1.2})):
+        cages = b._kernel_cages(poses)
+        np.testing.assert_allclose(cages, b.posed_cages(poses), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(cages[1], b.posed_cage(poses.scan(1)), rtol=0, atol=1e-12)
+    everyone = [np.arange(len(g.examples)) for g in body.groups]
+    for method in ("knn", "nearest"):
+        for exclude in (None, "arm_1", "torso_3"):
+            got = body._kernel_weights(poses, method, exclude, everyone)
+            for gi, w in enumerate(body.pose_weights(poses, method, exclude)):
+                np.testing.assert_allclose(got[:, gi, :w.shape[1]], w, rtol=0, atol=1e-14)
+    for gi, g in enumerate(body.groups):
+        for i in g.examples:
+            e = body.data.examples[i]
+            pose = Poses(e.base_translation[None], e.rotations[None], e.angles[None])
+            if g.mirrored:
+                pose = mirror_pose(pose, body.joint_names)
+            got = body._kernel_weights(pose, "knn", None, everyone)[0, gi, :len(g.examples)]
+            assert np.array_equal(got, (g.examples == i).astype(float)), (g.name, body.examples[i], got)
+    with pytest.raises(ValueError, match="finite"):
+        body.evaluate(Poses(np.full((1, 3), np.nan), poses.rotations[:1], poses.angles[:1]))
+    with pytest.raises(ValueError, match="reference"):
+        body.evaluate(poses.scan(0), exclude="reference")
+
+
+@pytest.mark.parametrize("base_level", [0, 1])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_patch_surface_engines_agree(data, dtype, base_level):
+    """PatchSurface's compiled pass against its numpy reference: limit, displaced (per vertex, in the patch
+    layout, into an ``out`` array), at levels with B-spline and dense patches."""
+    sd = Subdivision(np.full(len(data.cage_faces), 4), data.cage_faces.ravel(), len(data.cage_points))
+    points = data.cage_points + 0.02 * np.random.default_rng(9).standard_normal(data.cage_points.shape)
+    tol = 1e-12 if dtype == np.float64 else 1e-6
+    for level in (0, 2, 3):
+        fast, ref = PatchSurface(sd, level, base_level, dtype), PatchSurface(sd, level, base_level, dtype,
+                                                                             engine="numpy")
+        assert fast.engine == "numba"
+        (x, n), (x_ref, n_ref) = fast.limit(points), ref.limit(points)
+        np.testing.assert_allclose(x, x_ref, rtol=0, atol=tol)
+        np.testing.assert_allclose(n, n_ref, rtol=0, atol=1e-10 if dtype == np.float64 else 2e-3)  # unit vectors
+        d = np.random.default_rng(10).uniform(-0.01, 0.01, fast.n_verts)
+        np.testing.assert_allclose(fast.displaced(points, d), ref.displaced(points, d), rtol=0, atol=tol)
+        np.testing.assert_allclose(fast.displaced(points, None), ref.displaced(points, None), rtol=0, atol=tol)
+        dp = d[fast.patch_vertex]
+        out = np.full((fast.n_verts, 3), np.nan)
+        fast.displaced(points, dp, patch_layout=True, out=out)
+        np.testing.assert_allclose(out, ref.displaced(points, d), rtol=0, atol=tol)
+
+
+def test_patch_surface_falls_back_to_numpy_for_large_patches(data, monkeypatch):
+    from pipeline.core import surfacekernels
+
+    sd = Subdivision(np.full(len(data.cage_faces), 4), data.cage_faces.ravel(), len(data.cage_points))
+    monkeypatch.setattr(surfacekernels, "HS", 4)  # the kernels' buffers, as if patches of 5 x 5 did not fit
+    assert PatchSurface(sd, 3, 1).engine == "numpy"
+    assert PatchSurface(sd, 2, 1).engine == "numba"
+    with pytest.raises(ValueError, match="engine"):
+        PatchSurface(sd, 2, 1, engine="cuda")
+    with pytest.raises(ValueError, match="engine"):
+        PosableBody(data, engine="cuda")
 
 
 # ----------------------------------------------------------------------------------------------
