@@ -337,7 +337,10 @@ def test_limit_surface_lies_close_to_the_reference_scan(built, cage):
           f"{covered.mean():.1%} of scan points on the cage")
     assert median < 4.0 and p90 < 12.0
     assert covered.mean() > 0.7  # the head, neck and the scan's lower cut lie beyond the cage
-    assert abs(cage.report["scanToSurfaceMedianMm"] - median) < 0.1  # float32 points vs the stage's float64
+    # The report describes the fit to the reference scan, before the refit to every scan (§4.3) moved it.
+    fit_distance, fit_covered = surface_distances(sub, cage.fit_points, vertices)
+    fit_median = float(np.median(fit_distance[fit_covered] * 1000))
+    assert abs(cage.report["scanToSurfaceMedianMm"] - fit_median) < 0.1  # float32 points vs the stage's float64
 
 
 def test_refit_reproduces_target_limit_positions(cage):
