@@ -79,10 +79,11 @@ def main(argv: list[str]) -> int:
     asset, report_path = Path(argv[0]), Path(argv[1])
     render = Path(argv[argv.index("--render") + 1]) if "--render" in argv else None
     if "--variant" in argv:
+        variant = argv[argv.index("--variant") + 1]
         view = report_path.with_name("view.usda")
         view.write_text(f'#usda 1.0\n(\n    defaultPrim = "Body"\n    metersPerUnit = 1\n    upAxis = "Y"\n)\n\n'
                         f'def "Body" (\n    references = @{asset.resolve()}@\n'
-                        f'    variants = {{\n        string pose = "{argv[argv.index("--variant") + 1]}"\n    }}\n)\n{{\n}}\n')
+                        f'    variants = {{\n        string pose = "{variant}"\n    }}\n)\n{{\n}}\n')
         asset = view
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.wm.usd_import(filepath=str(asset), import_subdivision=True, import_skeletons=True,
