@@ -50,6 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.errors import InputError
+from pipeline.formats.files import read_input_text
 
 Array = NDArray[np.float64]
 
@@ -481,17 +482,7 @@ def _column(line: str, token_index: int) -> int:
 def read_bvh(path: str | os.PathLike[str]) -> Bvh:
     """Read a BVH file (UTF-8 or ASCII). Every problem is an InputError naming the file and line."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(path, "file not found") from None
-    except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        line = data[:exc.start].count(b"\n") + 1
-        raise InputError(f"{path}:{line}", f"not UTF-8 text (byte {exc.start})") from None
+    text = read_input_text(path)
     if "\x00" in text:
         line = text[:text.index("\x00")].count("\n") + 1
         raise InputError(f"{path}:{line}", "a NUL byte: not a BVH text file")

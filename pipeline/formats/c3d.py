@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.formats.files import read_input_bytes
 from pipeline.formats.trc import UNITS, MarkerTrajectories
 
 _UNIT_NAMES = {"mm": "mm", "millimeters": "mm", "millimetres": "mm", "cm": "cm", "m": "m", "meters": "m",
@@ -83,12 +84,7 @@ def _parse(data: bytes, where: str) -> MarkerTrajectories:
 def read_c3d(path: str | os.PathLike[str]) -> MarkerTrajectories:
     """Read the marker trajectories of a C3D file (any processor format the ``c3d`` package reads)."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(path, "file not found") from None
-    except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
+    data = read_input_bytes(path)
     try:
         return _parse(data, str(path))
     except InputError:

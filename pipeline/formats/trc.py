@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.errors import InputError
+from pipeline.formats.files import read_input_text
 
 Array = NDArray[np.float64]
 UNITS = {"mm": 0.001, "cm": 0.01, "m": 1.0}
@@ -201,17 +202,7 @@ def _value(field: str, where: str, column: int) -> float | None:
 def read_trc(path: str | os.PathLike[str]) -> MarkerTrajectories:
     """Read a TRC file. Every problem is an InputError naming the file and line."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(path, "file not found") from None
-    except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        line = data[:exc.start].count(b"\n") + 1
-        raise InputError(f"{path}:{line}", f"not UTF-8 text (byte {exc.start})") from None
+    text = read_input_text(path)
     return parse_trc(text, str(path))
 
 
