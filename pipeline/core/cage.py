@@ -42,7 +42,7 @@ import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from pipeline.core.closest import closest_on_triangles
+from pipeline.core.closest import MeshProximity
 from pipeline.core.raycast import RayCaster
 from pipeline.core.rotations import matrix_to_quat
 from pipeline.core.skinning import dual_quaternion
@@ -307,9 +307,8 @@ class _ScanMatcher:
     normal and whether it touches the scan's boundary (a hole or the scanner's cut)."""
 
     def __init__(self, vertices: Array, triangles: IntArray, candidates: int = 12) -> None:
-        self.corners = vertices[triangles]
-        self.tree = cKDTree(self.corners.mean(axis=1))
-        self.k = min(candidates, len(triangles))
+        self.mesh = MeshProximity(vertices, triangles, candidates)
+        self.corners = self.mesh.corners
         n = np.cross(self.corners[:, 1] - self.corners[:, 0], self.corners[:, 2] - self.corners[:, 0])
         length = np.linalg.norm(n, axis=1, keepdims=True)
         self.normals = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
@@ -320,18 +319,7 @@ class _ScanMatcher:
         self.at_boundary = on_boundary[triangles].any(axis=1)
 
     def __call__(self, points: Array) -> tuple[Array, IntArray]:
-        _, near = self.tree.query(points, k=self.k)
-        near = near.reshape(len(points), self.k)
-        best = np.full(len(points), np.inf)
-        closest = np.zeros_like(points)
-        which = np.zeros(len(points), dtype=np.int64)
-        for j in range(self.k):
-            t = near[:, j]
-            q = closest_on_triangles(points, self.corners[t, 0], self.corners[t, 1], self.corners[t, 2])
-            dist = np.linalg.norm(points - q, axis=1)
-            better = dist < best
-            best[better], closest[better], which[better] = dist[better], q[better], t[better]
-        return closest, which
+        return self.mesh.closest(points)
 
 
 def fit_cage(subdivision: Subdivision, points: ArrayLike, scan_vertices: ArrayLike, scan_triangles: ArrayLike,

@@ -45,24 +45,43 @@ def closest_on_triangles(points: NDArray[np.float64], a: NDArray[np.float64], b:
     return out
 
 
+class MeshProximity:
+    """Closest points on one triangle mesh, for many queries: a k-d tree over triangle centroids, built once.
+
+    ``vertices (V, 3)`` metres, ``triangles (T, 3)``; ``candidates``: how many nearest-centroid triangles each
+    query tests exactly, which is exact whenever triangles are small compared with the distances measured.
+    """
+
+    def __init__(self, vertices: NDArray[np.float64], triangles: NDArray[np.int64], candidates: int = 16) -> None:
+        self.corners = np.asarray(vertices, dtype=np.float64)[np.asarray(triangles)]
+        self.tree = cKDTree(self.corners.mean(axis=1))
+        self.k = min(candidates, len(self.corners))
+
+    def closest(self, points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """``(closest points (N, 3), their triangle (N,))`` for ``points (N, 3)``."""
+        p = np.asarray(points, dtype=np.float64)
+        _, near = self.tree.query(p, k=self.k)
+        near = near.reshape(len(p), self.k)
+        best = np.full(len(p), np.inf)
+        point = np.zeros_like(p)
+        which = np.full(len(p), -1, dtype=np.int64)
+        for j in range(self.k):
+            t = near[:, j]
+            q = closest_on_triangles(p, self.corners[t, 0], self.corners[t, 1], self.corners[t, 2])
+            d = np.linalg.norm(p - q, axis=1)
+            better = d < best
+            best[better], point[better], which[better] = d[better], q[better], t[better]
+        return point, which
+
+    def distance(self, points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """``(distance (N,) metres, nearest triangle (N,))`` for ``points (N, 3)``."""
+        p = np.asarray(points, dtype=np.float64)
+        q, which = self.closest(p)
+        return np.linalg.norm(p - q, axis=1), which
+
+
 def distance_to_mesh(points: NDArray[np.float64], vertices: NDArray[np.float64], triangles: NDArray[np.int64],
                      candidates: int = 16) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Distance from each point ``(N, 3)`` to a triangle mesh, and the nearest triangle ``(N,)``.
-
-    Exact among the ``candidates`` triangles whose centroids are nearest each point, which is
-    exact whenever triangles are small compared with the distances measured (scans near a body).
-    """
-    corners = vertices[triangles]
-    tree = cKDTree(corners.mean(axis=1))
-    k = min(candidates, len(triangles))
-    _, near = tree.query(points, k=k)
-    near = near.reshape(len(points), k)
-    best = np.full(len(points), np.inf)
-    which = np.full(len(points), -1, dtype=np.int64)
-    for j in range(k):
-        t = near[:, j]
-        q = closest_on_triangles(points, corners[t, 0], corners[t, 1], corners[t, 2])
-        d = np.linalg.norm(points - q, axis=1)
-        better = d < best
-        best[better], which[better] = d[better], t[better]
-    return best, which
+    """Distance from each point ``(N, 3)`` to a triangle mesh, and the nearest triangle ``(N,)``
+    (:class:`MeshProximity`, for one batch of queries)."""
+    return MeshProximity(vertices, triangles, candidates).distance(points)

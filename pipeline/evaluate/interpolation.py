@@ -16,10 +16,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from pipeline.asset import AssetLayout
-from pipeline.core.closest import closest_on_triangles
+from pipeline.core.closest import MeshProximity
 from pipeline.errors import InputError
 from pipeline.evaluate.truth import heldout_truth, scan_truth, subject_truth, truth_index
 from pipeline.session import Session
@@ -35,34 +34,12 @@ REGIONS = ("arm", "shoulder", "torso", "creases")
 LOO_METHODS = ("nearest", "knn", "rbf")
 
 
-class _TrueSurface:
+class _TrueSurface(MeshProximity):
     """A true mesh with its k-d tree built once, for many distance queries."""
 
-    def __init__(self, vertices: NDArray[np.float64], triangles: NDArray[np.int64], candidates: int = 16) -> None:
-        self.corners = vertices[triangles]
-        self.tree = cKDTree(self.corners.mean(axis=1))
-        self.k = min(candidates, len(triangles))
-
-    def closest(self, points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-        """``(closest points (N, 3), triangle (N,))`` on the mesh (exact among the nearest candidates)."""
-        p = np.asarray(points, dtype=np.float64)
-        _, near = self.tree.query(p, k=self.k)
-        near = near.reshape(len(p), self.k)
-        best = np.full(len(p), np.inf)
-        point = np.zeros_like(p)
-        which = np.zeros(len(p), dtype=np.int64)
-        for j in range(self.k):
-            t = near[:, j]
-            q = closest_on_triangles(p, self.corners[t, 0], self.corners[t, 1], self.corners[t, 2])
-            d = np.linalg.norm(p - q, axis=1)
-            better = d < best
-            best[better], point[better], which[better] = d[better], q[better], t[better]
-        return point, which
-
-    def distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+    def distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:  # type: ignore[override]
         """``(N,)`` metres from each point ``(N, 3)`` to the mesh (exact among the nearest candidates)."""
-        p = np.asarray(points, dtype=np.float64)
-        return np.linalg.norm(p - self.closest(p)[0], axis=1)
+        return super().distance(points)[0]
 
     def normals(self, triangles: NDArray[np.int64]) -> NDArray[np.float64]:
         """Unit normals ``(N, 3)`` of the given triangles."""
