@@ -54,14 +54,15 @@ def _gauge_fixed(model: kin.KinematicModel, glob: np.ndarray) -> np.ndarray:
 
 
 def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder",) * 4 + ("torso",) * 3,
-           noise: float = 0.0) -> Truth:
+           noise: float = 0.0, scale: float = 1.0) -> Truth:
+    """``scale``: the true bone translations are the template's times this (plus 1 cm noise)."""
     spec = load_skeleton()
     model = kin.kinematic_model(spec)
     rng = np.random.default_rng(seed)
     template = kin.global_vector(model, kin.Kinematics(model.default_translations, model.default_axes))
-    glob = template + np.where([".translation." in g for g in model.global_labels],
-                               rng.normal(scale=0.01, size=model.global_size),
-                               rng.normal(scale=0.1, size=model.global_size))
+    is_translation = np.array([".translation." in g for g in model.global_labels])
+    glob = template * np.where(is_translation, scale, 1.0) + np.where(
+        is_translation, rng.normal(scale=0.01, size=model.global_size), rng.normal(scale=0.1, size=model.global_size))
     glob = _gauge_fixed(model, glob)
     kinematics = kin.kinematics_of(model, glob)
 
@@ -177,10 +178,28 @@ def test_locks_reference_and_mirrors_hold(spec, exact, exact_solution):
                                       spec.joint(name).translation)
 
 
+def test_a_far_template_does_not_bias_the_bones(spec):
+    """A subject 10 % smaller than the template, exact markers, the default bone prior: the prior
+    steers the first solve and is then re-centred and loosened, so the markers decide the bones."""
+    small = _truth(seed=3, scale=0.9)
+    solved = [j for j in range(small.model.joint_count) if small.model.trans_offset[j] >= 0]
+
+    def error(result) -> float:
+        return float(np.abs(result.kinematics.bone_translations[solved]
+                            - small.kinematics.bone_translations[solved]).max())
+
+    held = solve(spec, small.observations, prior_rounds=0)
+    free = solve(spec, small.observations)
+    assert held.converged and free.converged
+    assert error(held) > 0.005  # the template's pull, with the prior at the template
+    assert error(free) < 5e-5 and free.rms < 1e-6
+
+
 def test_both_methods_reach_the_same_minimum(spec):
     truth = _truth(seed=2, datasets=("arm", "shoulder", "torso"), noise=0.001)  # small: L-BFGS-B is slow
-    lm = solve(spec, truth.observations, method="lm")
-    lbfgsb = solve(spec, truth.observations, method="lbfgsb")
+    # One fixed objective (the prior at the template: no re-centred rounds, where L-BFGS-B crawls).
+    lm = solve(spec, truth.observations, method="lm", prior_rounds=0)
+    lbfgsb = solve(spec, truth.observations, method="lbfgsb", prior_rounds=0)
     assert lm.converged and lbfgsb.converged
     assert 0.0005 < lm.rms < 0.002  # the noise, less what the fit absorbs
     assert abs(lbfgsb.cost - lm.cost) <= 1e-5 * lm.cost
@@ -341,9 +360,10 @@ def test_virtual_session_skin_markers(spec, session, capsys):
     rigid = _rigid_reference_fit(obs)
     assert result.converged
     # Markers ride on skin that slides and bulges (DQS skinning, muscle correctives, a twist spread
-    # over two bones): one free rigid body per joint and scan, moving the reference scan's markers,
-    # leaves `rigid` (6-7 mm); the skeleton, one set of kinematics and local markers for all scans,
-    # does no worse. A 2 mm RMS is out of reach of any rigid-segment model of these markers.
+    # over two bones, a spine bending at four joints): one free rigid body per joint and scan,
+    # moving the reference scan's markers, leaves `rigid` (6-7 mm); the skeleton, one set of
+    # kinematics and local markers for all scans, does no worse. A 2 mm RMS is out of reach of any
+    # rigid-segment model of these markers (the torso alone leaves 7-8 mm).
     assert result.rms <= 1.05 * rigid
     assert result.residual_scan[0] < 0.003  # the reference scan (the neutral pose)
     frame = result.frames[0]
@@ -365,5 +385,8 @@ def test_virtual_session_skin_markers(spec, session, capsys):
               f"{result.iterations} iterations, {result.seconds:.1f} s; bone length errors (mm): "
               + ", ".join(f"{k} {v * 1000:+.1f}" for k, v in errors.items())
               + f"; elbow centre {elbow_error * 1000:.1f} mm off")
-    assert abs(errors["forearm"]) < 0.010 and abs(errors["clavicle"]) < 0.015 and abs(errors["upper arm"]) < 0.025
-    assert elbow_error < 0.010
+    # Markers on skin that one joint carries and the re-centred bone prior: the arm's bones within a
+    # few mm (docs/solve-accuracy.md). The clavicle's centre is weakly determined (four markers on
+    # skin the spine carries as much as the clavicle, two girdle scans): 20-25 mm off along the bone.
+    assert abs(errors["upper arm"]) < 0.005 and abs(errors["forearm"]) < 0.005 and abs(errors["clavicle"]) < 0.035
+    assert elbow_error < 0.008

@@ -14,8 +14,9 @@ from scipy.spatial import cKDTree
 from pipeline.core.closest import distance_to_mesh
 from pipeline.formats.meshes import read_scan_mesh
 from pipeline.session import load_session, read_labels
-from pipeline.synth.markerplan import MARKER_COLOURS
-from pipeline.synth.session import NOISE_SIGMA, synthesize
+from pipeline.synth.markerplan import ARM_SHOULDER_REGIONS, MARKER_COLOURS, TORSO_REGIONS, place_markers
+from pipeline.synth.session import NOISE_SIGMA, PRESETS, scanned_height_range, synthesize
+from pipeline.synth.subject import load_subject
 
 SCANS = ("arm_12", "shoulder_05", "torso_01")  # elbow bent 130 deg; arm lowered 45 deg; torso twisted
 
@@ -129,6 +130,36 @@ def test_same_seed_same_bytes(session, tmp_path):
     other = tmp_path / "other"
     synthesize(other, "quick", seed=4, only=("torso_01",))
     assert (other / "scans/torso_01.ply").read_bytes() != (session / "scans/torso_01.ply").read_bytes()
+
+
+@pytest.mark.parametrize("morph", [{}, {"height": 0.0}])
+def test_markers_sit_on_skin_their_joint_carries(morph):
+    """Each marker where its joint's bones hold at least the region's share of the skin weight and
+    the neighbouring segment's at most its limit (docs/solve-accuracy.md), dots apart, 48 + 90."""
+    subject = load_subject(morph)
+    y_min, _ = scanned_height_range(subject)
+    radius = PRESETS["quick"].dot_radius
+    placement = place_markers(subject.rest_points, subject.triangles, subject.weights, subject.bone_names,
+                              y_min + 0.02, radius, np.random.default_rng(0))
+    weights = subject.weights.toarray()
+    corners = subject.triangles[placement.triangle]
+    at = np.einsum("mk,mkb->mb", placement.barycentric, weights[corners])  # skin weights at each marker
+    index = {name: b for b, name in enumerate(subject.bone_names)}
+    joints = np.array(placement.joints)
+    prefixes = np.array([label[:4] for label in placement.labels])
+    for painted, regions in (("arm", ARM_SHOULDER_REGIONS), ("torso", TORSO_REGIONS)):
+        in_set = np.array([painted in sets for sets in placement.sets])
+        assert in_set.sum() == sum(r.count for r in regions) == (48 if painted == "arm" else 90)
+        for r in regions:
+            mine = in_set & (joints == r.joint) & (prefixes == r.prefix)
+            assert mine.sum() == r.count, r.prefix
+            share = at[mine][:, [index[b] for b in r.bones]].sum(axis=1)
+            assert share.min() >= r.min_share - 1e-9, r.prefix
+            if r.other:
+                assert at[mine][:, [index[b] for b in r.other]].sum(axis=1).max() <= r.max_other + 1e-9, r.prefix
+    positions = placement.positions(subject.rest_points, subject.triangles)
+    gaps = np.linalg.norm(positions[:, None] - positions[None], axis=2) + np.eye(len(positions))
+    assert gaps.min() >= 0.75 * 4 * radius - 1e-9
 
 
 def test_cli_rejects_bad_morph(tmp_path):

@@ -18,8 +18,15 @@ over the per-scan poses ``q``, the global kinematics ``k`` and the local marker 
    from a far start);
 3. the problem is solved with ``m`` locked, then again with ``m`` free (the paper's first
    convergence trick); markers not seen in the reference scan join in the second solve, placed
-   where the first solve's poses put them;
-4. DOFs are scaled (the second trick): metres by 1 m and radians by pi, so all range over about
+   where the first solve's poses put them. The first solve also holds the axis directions at the
+   template's: with the reference scan's ``m`` and rough initial poses it would otherwise turn an
+   axis to stand in for another (the wrist hinge taking the forearm's twist, measured on the
+   virtual session: a minimum with 7 mm residual in the arm scans instead of 3.5 mm);
+4. the weak bone prior (below) is re-centred on the solution and loosened, round by round, so
+   the template's bone lengths decide only where the markers cannot, not where they merely
+   decide weakly (docs/solve-accuracy.md: the shoulder centre sits in a valley so flat that the
+   template pulled it 8 mm off on exact rigid markers);
+5. DOFs are scaled (the second trick): metres by 1 m and radians by pi, so all range over about
    [-1, 1], then by the number of transforms each moves (per-scan DOFs) or that number times the
    number of scans (global DOFs).
 
@@ -61,6 +68,9 @@ METRE_RANGE = 1.0
 """Metres per unit of a scaled translation DOF: a body fits in [-1, 1] m around its base."""
 RADIAN_RANGE = np.pi
 """Radians per unit of a scaled angle or rotation-vector DOF."""
+PRIOR_FLOOR = 0.01
+"""The bone prior's weight never drops below this share of ``bone_prior`` in the re-centred rounds
+(:func:`solve`): directions no marker determines stay held."""
 
 
 @dataclass(frozen=True)
@@ -316,6 +326,8 @@ def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
     v = np.zeros((g_count, g_count))
     if k_count:
         v[:k_count, :k_count] = jk_flat.T @ jk_flat + gj.T @ gj
+        # Held globals (scale 0) have zero columns: an identity row keeps their step at zero.
+        v[np.arange(k_count), np.arange(k_count)] += problem.global_scale == 0.0
     if free_m.size:
         mm = np.einsum("smij,smil->mjl", jm, jm)
         for i in range(free_m.size):
@@ -641,7 +653,8 @@ def _underdetermined(model: KinematicModel, obs: MarkerObservations, seen: NDArr
 
 def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "lm", robust: str | None = None,
           *, robust_scale: float = 0.005, outlier_threshold: float = 0.02, min_markers: int = 3,
-          underdetermined: str = "error", bone_prior: float = 1.0, max_iterations: int | None = None,
+          underdetermined: str = "error", bone_prior: float = 1.0, prior_rounds: int = 8,
+          prior_decay: float = 0.25, prior_tolerance: float = 1e-4, max_iterations: int | None = None,
           max_seconds: float | None = None) -> SolveResult:
     """Solve eq. 3 for kinematics, poses and local marker positions over all scans (§3.3).
 
@@ -659,7 +672,12 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     ``bone_prior * (t - t_template)`` for every solved bone translation component, a weak pull
     toward the template that only decides where the markers cannot (0 is eq. 3 exactly). With
     skin markers some joint centres sit in flat valleys of eq. 3: on the virtual paper session the
-    clavicle's centre drifts 0.4 m for 0.6 % of the cost without it. ``max_iterations`` per
+    clavicle's centre drifts 0.4 m for 0.6 % of the cost without it. Then ``prior_rounds`` times
+    the prior is re-centred on the solution and its weight multiplied by ``prior_decay`` (never
+    below :data:`PRIOR_FLOOR` times ``bone_prior``), and the solve resumed, until no bone
+    translation moves more than ``prior_tolerance`` metres in a round: the template's lengths
+    steer the first solve out of a far start, the markers decide the answer (0 rounds: the
+    template's pull stays, 8 to 17 mm on the upper arm of the virtual subject). ``max_iterations`` per
     solve (default 200 for LM, 20000 for L-BFGS-B) and ``max_seconds`` (both solves together)
     bound the work; hitting either leaves ``converged`` false.
 
@@ -733,7 +751,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     # Step 3: m locked, then m free.
     is_translation = np.array([".translation." in label for label in model.global_labels], dtype=bool)
     problem = _Problem(model, marker_joint, observed, seen & in_ref[None], pose_free, np.zeros(m_count, dtype=bool),
-                       True, pose_scale, global_scale, local_scale, robust, robust_scale, glob.copy(),
+                       True, pose_scale, np.where(is_translation, global_scale, 0.0), local_scale,
+                       robust, robust_scale, glob.copy(),
                        np.where(is_translation, bone_prior, 0.0),
                        tuple(np.flatnonzero(np.array(obs.datasets) == d) for d in dict.fromkeys(obs.datasets)))
     # The first solve only has to bring the poses near the valley; its slow tail (a flat valley
@@ -747,8 +766,17 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
             rel = observed[where, m] - origin[where, marker_joint[m]]
             local[m] = np.einsum("sji,sj->si", rot[where, marker_joint[m]], rel).mean(axis=0)
         params = replace(params, local=local)
-    problem = replace(problem, active=seen, marker_free=np.ones(m_count, dtype=bool))
+    problem = replace(problem, active=seen, marker_free=np.ones(m_count, dtype=bool), global_scale=global_scale)
     params, it2, ok2 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
+    for k in range(prior_rounds if bone_prior > 0.0 else 0):
+        before = params.glob.copy()
+        problem = replace(problem, prior_centre=before,
+                          prior_weight=np.where(is_translation, bone_prior * max(prior_decay ** (k + 1), PRIOR_FLOOR),
+                                                0.0))
+        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
+        it2, ok2 = it2 + it3, ok2 and ok3
+        if np.max(np.abs(np.where(is_translation, params.glob - before, 0.0)), initial=0.0) < prior_tolerance:
+            break
 
     # Report.
     final = _terms(problem, params, jacobian=False)

@@ -20,7 +20,18 @@ BONES = {
     "forearm": ("l_elbow", "l_wrist", "lowerarm01.L", "wrist.L"),
     "shoulder_width": ("l_shoulder", "r_shoulder", "upperarm01.L", "upperarm01.R"),
 }
-"""The joint correspondence for bone lengths (docs/metrics.md)."""
+"""The joint correspondence for bone lengths (docs/metrics.md). The virtual subject's posing
+(:mod:`pipeline.synth.posing`) turns every paper joint about exactly these points (the clavicle
+about ``clavicle``'s head, the shoulder's swing and both halves of its twist about
+``upperarm01``'s head, elbow bend and twist about ``lowerarm01``'s head, the wrist about
+``wrist``'s head), so they are the true centres of rotation (docs/solve-accuracy.md)."""
+
+TRUE_CENTRES = {
+    "l_clavicle": "clavicle.L", "l_shoulder": "upperarm01.L", "l_elbow": "lowerarm01.L",
+    "l_forearm": "lowerarm01.L", "l_wrist": "wrist.L",
+}
+"""Solved joint -> true centre, for the joints whose true position the subject defines. The
+torso's two joints have none: the subject's spine bends at four (``spine01``-``spine04``)."""
 
 
 def needs(layout: AssetLayout, session: Session) -> Path:
@@ -34,7 +45,8 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     and ``bone_length_error_pct`` {``max``} over :data:`BONES` in the reference pose;
     ``bones`` per bone (solved, true, error, mm); ``heldout_ik_rms_mm``: RMS distance between the
     true markers of each held-out pose and the markers of the pose IK finds for them (fixed
-    kinematics); ``seconds``, ``method``.
+    kinematics); ``residual_dataset_mm`` per data set; ``floor`` (:func:`rigid_floor`) and
+    ``residual_vs_floor``, the residual over the floor's; ``seconds``, ``method``.
     """
     from pipeline.core.kinematics import Kinematics
     from pipeline.core.posesolve import LocalMarkers, solve_pose
@@ -60,27 +72,87 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(rig["marker_labels"], rig["marker_joints"], strict=True)))
     kinematics = Kinematics(rig["bone_translations"], rig["axes"])
     local = LocalMarkers(tuple(rig["marker_labels"]), tuple(rig["marker_joints"]), rig["local_markers"])
-    column = [index["marker_labels"].index(label) for label in local.labels]
-    frames = np.array([heldout_truth(truth_dir, name)["markers"][column]
-                       for name in sorted(index["heldout"])])
+    frames = _heldout_frames(truth_dir, index, local.labels)
     fit = solve_pose(spec, kinematics, local, frames)
     report = rig["report"]
+    floor = rigid_floor(layout, session, truth_dir, true_joint, dict(zip(names, kinematics.bone_translations,
+                                                                         strict=True)),
+                        dict(zip(names, kinematics.axes, strict=True)))
     return {
         "residual_rms_mm": float(report.get("rms_mm", np.nan)),
+        "residual_dataset_mm": {k: float(v) for k, v in report.get("residual_dataset_mm", {}).items()},
         "bone_length_error_mm": {"mean": float(np.mean(errors)), "max": float(np.max(errors))},
         "bone_length_error_pct": {"max": float(max(b["error_pct"] for b in bones.values()))},
         "bones": bones,
         "heldout_ik_rms_mm": float(np.sqrt(np.mean(fit.residual**2)) * 1000),
         "heldout_poses": len(frames),
+        "floor": floor,
+        "residual_vs_floor": float(report.get("rms_mm", np.nan)) / floor["residual_rms_mm"],
         "seconds": float(report.get("seconds", np.nan)),
         "method": str(report.get("method", "")),
     }
 
 
+def _heldout_frames(truth_dir: Path, index: dict[str, Any], labels: tuple[str, ...]) -> np.ndarray:
+    """The held-out poses' true marker positions (F, M, 3) in ``labels`` order."""
+    column = [index["marker_labels"].index(label) for label in labels]
+    return np.array([heldout_truth(truth_dir, name)["markers"][column] for name in sorted(index["heldout"])])
+
+
+def rigid_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joint: dict[str, np.ndarray],
+                translations: dict[str, np.ndarray], axes: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The best fit of the solve's own observations with the arm's true joint centres held fixed.
+
+    The skeleton template with the bone translations between the joints of :data:`TRUE_CENTRES`
+    set to the true centres (reference pose) and fixed; the torso's translations, the clavicle's
+    place on the torso, the axes, every pose and every local marker position solved as the solve
+    stage does, starting from the solved ``translations`` and ``axes`` (joint -> (3,), so the fit
+    finds the minimum next to the solve's, not another one). What is left is what rigid segments
+    cannot follow of the skin: no skeleton the solve could find does much better.
+    ``residual_rms_mm`` and ``residual_dataset_mm`` as the solve's; ``heldout_ik_rms_mm``: IK with
+    this fit's kinematics and local markers.
+    """
+    import dataclasses
+
+    from pipeline.core.posesolve import solve, solve_pose
+    from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
+    from pipeline.stages.solve import read_observations
+
+    obs, _ = read_observations(session, layout)
+    spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(obs.labels, obs.joints, strict=True)))
+    by_name = {j.name: j for j in spec.joints}
+    mirror = np.array([-1.0, 1.0, 1.0])
+    joints = []
+    for joint in spec.joints:
+        if joint.parent is not None:
+            joint = dataclasses.replace(joint, translation=tuple(float(x) for x in translations[joint.name]),
+                                        axis=None if joint.axis is None else tuple(float(x) for x in axes[joint.name]))
+        original = by_name[joint.mirror] if joint.mirror else joint
+        parent = by_name[original.parent] if original.parent else None
+        if original.name in TRUE_CENTRES and parent is not None and parent.name in TRUE_CENTRES:
+            t = true_joint[TRUE_CENTRES[original.name]] - true_joint[TRUE_CENTRES[parent.name]]
+            t = t * mirror if joint.mirror else t
+            joint = dataclasses.replace(joint, translation=tuple(float(x) for x in t), translation_fixed=True)
+        joints.append(joint)
+    pinned = dataclasses.replace(spec, joints=tuple(joints))
+    result = solve(pinned, obs, underdetermined="allow")
+    frames = _heldout_frames(truth_dir, truth_index(truth_dir), result.local_markers.labels)
+    fit = solve_pose(pinned, result.kinematics, result.local_markers, frames)
+    per_dataset = {}
+    for dataset in dict.fromkeys(obs.datasets):
+        rows = np.array(obs.datasets) == dataset
+        per_dataset[dataset] = float(np.sqrt(np.nanmean(result.residuals[rows] ** 2)) * 1000)
+    return {"residual_rms_mm": float(result.rms * 1000), "residual_dataset_mm": per_dataset,
+            "heldout_ik_rms_mm": float(np.sqrt(np.mean(fit.residual ** 2)) * 1000)}
+
+
 def rows(s: dict[str, Any]) -> list[tuple[str, str]]:
     return [("solve residual RMS (mm)", f"{s['residual_rms_mm']:.2f}"),
+            ("solve residual, rigid floor (mm)", f"{s['floor']['residual_rms_mm']:.2f} "
+                                                 f"(x{s['residual_vs_floor']:.2f})"),
             ("bone length error mean / max (mm)",
              f"{s['bone_length_error_mm']['mean']:.2f} / {s['bone_length_error_mm']['max']:.2f}"),
             ("bone length error max (%)", f"{s['bone_length_error_pct']['max']:.2f}"),
-            ("held-out IK marker RMS (mm)", f"{s['heldout_ik_rms_mm']:.2f}"),
+            ("held-out IK marker RMS (mm)", f"{s['heldout_ik_rms_mm']:.2f} "
+                                            f"(floor {s['floor']['heldout_ik_rms_mm']:.2f})"),
             ("solve seconds", f"{s['seconds']:.1f} ({s['method']})")]

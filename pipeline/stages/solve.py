@@ -38,10 +38,14 @@ def observations(context: StageContext):
 
     Markers labelled in no scan are left out (returned separately): nothing can be solved for them.
     """
+    return read_observations(context.session, context.layout)
+
+
+def read_observations(session, layout):
+    """:func:`observations` of a ``session`` and an asset ``layout`` (what ``evaluate`` reads too)."""
     from pipeline.core.posesolve import MarkerObservations
     from pipeline.usd.markers import read_markers
 
-    session, layout = context.session, context.layout
     labels = session.markerset.labels
     positions = np.full((len(session.scans), len(labels), 3), np.nan)
     index = {label: m for m, label in enumerate(labels)}
@@ -61,6 +65,12 @@ def observations(context: StageContext):
         labels=tuple(labels[m] for m in keep), joints=tuple(session.markerset.markers[m].joint for m in keep),
         positions=positions[:, keep], reference=reference)
     return obs, unused
+
+
+def _per_dataset(datasets: tuple[str, ...], residuals: np.ndarray) -> dict[str, float]:
+    """RMS residual (mm) over the seen markers of each data set's scans."""
+    rows = np.array(datasets)
+    return {d: float(np.sqrt(np.nanmean(residuals[rows == d] ** 2)) * 1000) for d in dict.fromkeys(datasets)}
 
 
 def _provenance(context: StageContext, config: SolveConfig) -> Provenance:
@@ -95,6 +105,7 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
         "method": result.method, "robust": result.robust or "none", "rms_mm": float(result.rms * 1000),
         "iterations": int(result.iterations), "seconds": float(result.seconds), "converged": bool(result.converged),
         "residual_scan_mm": {s: float(r * 1000) for s, r in zip(result.scans, result.residual_scan, strict=True)},
+        "residual_dataset_mm": _per_dataset(obs.datasets, result.residuals),
         "residual_marker_mm": {m: float(r * 1000) for m, r in zip(obs.labels, result.residual_marker, strict=True)
                                if np.isfinite(r)},
         "outliers": [f"{o.scan}:{o.label}:{o.distance * 1000:.1f}mm" for o in result.outliers],

@@ -3,9 +3,17 @@
 The paper placed 48 markers for the arm and shoulder data sets and 90 for the torso, aiming at
 three visible per body part and placing about four times that many. Here each marker is a point
 on a body triangle (barycentric coordinates), so it moves with the skin, non-rigidly, as on a
-person. Markers are spread by farthest-point sampling over the skin that one skeleton joint
-carries most of (see :data:`MIN_SHARE`), at least two dot
-diameters apart, so dots never merge even in the reference scan, which carries them all.
+person. Markers are spread by farthest-point sampling, at least two dot diameters apart (so dots
+never merge even in the reference scan, which carries them all), over the skin that one skeleton
+joint carries: where that joint's bones hold at least :attr:`Region.min_share` of the skin weight
+and the bones of the neighbouring segment at most :attr:`Region.max_other`.
+
+That is where a studio puts tracking markers: on the middle of a segment and on bony landmarks,
+not across a joint where skin stretches between two bones. It matters for the skeleton (measured
+in ``docs/solve-accuracy.md``): MakeHuman's skin over the clavicle and acromion follows the upper
+arm by 20-40 %, so markers there, treated as riding the clavicle, drag the solved shoulder centre
+about 10 mm toward the neck. No skin of the rig is carried more than half by the clavicle, so the
+girdle gets a few markers where the arm's share is smallest, and the chest the markers it gives up.
 """
 
 from __future__ import annotations
@@ -14,18 +22,44 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# paper joint -> (MakeHuman bones whose skin it carries, label prefix, count); counts sum to 48 / 90.
+
+@dataclass(frozen=True)
+class Region:
+    """The markers of one joint: the MakeHuman ``bones`` whose skin it carries, the label
+    ``prefix`` and ``count``; candidates need at least ``min_share`` of their skin weight on
+    ``bones``, at most ``max_other`` on the ``other`` bones (the neighbouring segment),
+    (``dominant``) more on ``bones`` than any other joint's region has there, and a surface
+    normal whose cosine with the region's thinnest axis is at most ``max_flat_cos`` in magnitude
+    (below 1: the edges of a flat segment, such as the sides of the hand, which the scanner's
+    horizontal heads see while the arms are out with the palms down)."""
+
+    joint: str
+    bones: tuple[str, ...]
+    prefix: str
+    count: int
+    min_share: float = 0.3
+    other: tuple[str, ...] = ()
+    max_other: float = 1.0
+    dominant: bool = True
+    max_flat_cos: float = 1.0
+
+
+HAND = ("wrist.L", "metacarpal1.L", "metacarpal2.L", "metacarpal3.L", "metacarpal4.L")
+UPPER_ARM = ("upperarm01.L", "upperarm02.L")
+FOREARM = ("lowerarm01.L", "lowerarm02.L")
+# Counts sum to 48 (arm and shoulder) and 90 (torso), as in §2.3.
 ARM_SHOULDER_REGIONS = (
-    ("l_wrist", ("wrist.L", "metacarpal1.L", "metacarpal2.L", "metacarpal3.L", "metacarpal4.L"), "LHND", 8),
-    ("l_forearm", ("lowerarm01.L", "lowerarm02.L"), "LFRM", 12),
-    ("l_shoulder", ("upperarm01.L", "upperarm02.L"), "LUPA", 12),
-    ("l_clavicle", ("clavicle.L", "shoulder01.L"), "LCLV", 10),
-    ("abdomen", ("spine01", "spine02"), "CHST", 6),
+    Region("l_wrist", HAND, "LHND", 8, other=FOREARM, max_other=0.1, max_flat_cos=0.6),
+    Region("l_forearm", FOREARM, "LFRM", 12, min_share=0.9),
+    Region("l_shoulder", UPPER_ARM, "LUPA", 12, min_share=0.9),
+    Region("l_clavicle", ("clavicle.L", "shoulder01.L"), "LCLV", 4, min_share=0.25,
+           other=UPPER_ARM + FOREARM, max_other=0.1, dominant=False),
+    Region("abdomen", ("spine01", "spine02"), "CHST", 12, min_share=0.5, other=UPPER_ARM, max_other=0.1),
 )
 TORSO_REGIONS = (
-    ("base", ("spine05", "root", "pelvis.L", "pelvis.R"), "PELV", 24),
-    ("waist", ("spine04", "spine03"), "WAIS", 33),
-    ("abdomen", ("spine02", "spine01", "breast.L", "breast.R"), "ABDO", 33),
+    Region("base", ("spine05", "root", "pelvis.L", "pelvis.R"), "PELV", 24),
+    Region("waist", ("spine04", "spine03"), "WAIS", 33),
+    Region("abdomen", ("spine02", "spine01", "breast.L", "breast.R"), "ABDO", 33),
 )
 
 MARKER_COLOURS = {
@@ -40,9 +74,6 @@ MARKER_COLOURS = {
 }
 """The eight make-up colours (§2.3) as the scanner's colour camera records them, RGB 0-255."""
 
-MIN_SHARE = 0.3
-"""A marker rides on the joint whose bones carry the largest share of the skin weight there, if
-that share is at least this (skin weights of the MakeHuman rig are smooth and wide)."""
 CANDIDATES = 40000
 """Surface samples the markers are chosen from (area-uniform over the body)."""
 
@@ -88,6 +119,14 @@ def _farthest_points(candidates: np.ndarray, points: np.ndarray, taken: np.ndarr
     return chosen
 
 
+def _edge_of_flat(positions: np.ndarray, normals: np.ndarray, inside: np.ndarray, max_cos: float) -> np.ndarray:
+    """Samples whose unit normal is within ``arccos(max_cos)`` of perpendicular to the thinnest
+    principal axis of the ``inside`` samples (the edges of a flat region)."""
+    pts = positions[inside]
+    _, vecs = np.linalg.eigh(np.cov((pts - pts.mean(axis=0)).T))
+    return np.abs(normals @ vecs[:, 0]) <= max_cos
+
+
 def _assign_colours(positions: np.ndarray) -> list[str]:
     """Colour each marker so that same-coloured markers are as far apart as possible (greedy)."""
     names = list(MARKER_COLOURS)
@@ -118,18 +157,20 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
     tri = rng.choice(len(triangles), size=CANDIDATES, p=area / area.sum())
     bary = rng.dirichlet((1.0, 1.0, 1.0), size=CANDIDATES)
     positions = np.einsum("nk,nkd->nd", bary, corners[tri])
+    normals = edges[tri] / np.maximum(2.0 * area[tri], 1e-300)[:, None]
     w = weights.tocsr() if hasattr(weights, "tocsr") else np.asarray(weights)
     index = {name: i for i, name in enumerate(bone_names)}
     min_gap = 4.0 * dot_radius
 
+    def share(bones: tuple[str, ...]) -> np.ndarray:
+        per_vertex = np.asarray(w[:, [index[b] for b in bones if b in index]].sum(axis=1)).ravel()
+        return np.einsum("nk,nk->n", bary, per_vertex[triangles[tri]])
+
     # Partition the samples by the joint that carries most of their skin weight ("other" last).
     region_bones: dict[str, tuple[str, ...]] = {}
-    for joint, bones, _, _ in TORSO_REGIONS + ARM_SHOULDER_REGIONS:
-        region_bones[joint] = tuple(dict.fromkeys(region_bones.get(joint, ()) + bones))
-    shares = []
-    for bones in region_bones.values():
-        per_vertex = np.asarray(w[:, [index[b] for b in bones if b in index]].sum(axis=1)).ravel()
-        shares.append(np.einsum("nk,nk->n", bary, per_vertex[triangles[tri]]))
+    for r in TORSO_REGIONS + ARM_SHOULDER_REGIONS:
+        region_bones[r.joint] = tuple(dict.fromkeys(region_bones.get(r.joint, ()) + r.bones))
+    shares = [share(bones) for bones in region_bones.values()]
     shares.append(1.0 - np.sum(shares, axis=0))
     owner = np.argmax(np.array(shares), axis=0)
     joint_index = {joint: k for k, joint in enumerate(region_bones)}
@@ -137,17 +178,28 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
     labels, joints, sets, chosen_all = [], [], [], []
     taken = np.zeros((0, 3))
     for regions, painted in ((TORSO_REGIONS, ("torso",)), (ARM_SHOULDER_REGIONS, ("arm", "shoulder"))):
-        for joint, _bones, prefix, count in regions:
-            k = joint_index[joint]
-            region = np.flatnonzero((owner == k) & (shares[k] >= MIN_SHARE) & (positions[:, 1] > min_height))
-            try:
-                chosen = _farthest_points(region, positions, taken, count, min_gap)
-            except ValueError:  # a small body (a low height morph): dots one diameter apart still separate
-                chosen = _farthest_points(region, positions, taken, count, 0.75 * min_gap)
+        for r in regions:
+            k = joint_index[r.joint]
+            ok = (share(r.bones) >= r.min_share) & (positions[:, 1] > min_height)
+            if r.dominant:
+                ok &= owner == k
+            if r.other:
+                ok &= share(r.other) <= r.max_other
+            edge = _edge_of_flat(positions, normals, ok, r.max_flat_cos) if r.max_flat_cos < 1.0 else ok
+            # A small body (a low height morph) may not have room: dots one diameter apart still
+            # separate, and a flat segment's markers may then go on its faces too.
+            tries = [(ok & edge, min_gap), (ok & edge, 0.75 * min_gap), (ok, min_gap), (ok, 0.75 * min_gap)]
+            for n, (mask, gap) in enumerate(tries):
+                try:
+                    chosen = _farthest_points(np.flatnonzero(mask), positions, taken, r.count, gap)
+                    break
+                except ValueError:
+                    if n == len(tries) - 1:
+                        raise
             taken = np.vstack([taken, positions[chosen]])
             for k, c in enumerate(chosen, start=1):
-                labels.append(f"{prefix}{k:02d}")
-                joints.append(joint)
+                labels.append(f"{r.prefix}{k:02d}")
+                joints.append(r.joint)
                 sets.append(painted)
                 chosen_all.append(c)
     picked = np.array(chosen_all)
