@@ -22,10 +22,12 @@ over the per-scan poses ``q``, the global kinematics ``k`` and the local marker 
    template's: with the reference scan's ``m`` and rough initial poses it would otherwise turn an
    axis to stand in for another (the wrist hinge taking the forearm's twist, measured on the
    virtual session: a minimum with 7 mm residual in the arm scans instead of 3.5 mm);
-4. the weak bone prior (below) is re-centred on the solution and loosened, round by round, so
-   the template's bone lengths decide only where the markers cannot, not where they merely
-   decide weakly (docs/solve-accuracy.md: the shoulder centre sits in a valley so flat that the
-   template pulled it 8 mm off on exact rigid markers);
+4. the weak bone prior (below) is re-centred on the solution and loosened, round by round, for
+   the bone translations the markers pin to within :data:`PRIOR_SPREAD` (a standard error, judged
+   jointly, :func:`_marker_decided`), so the template's bone lengths decide only where the markers
+   cannot, not where they merely decide weakly (docs/solve-accuracy.md: the shoulder centre sits
+   in a valley so flat that the template pulled it 8 mm off on exact rigid markers); bones the
+   markers leave centimetres uncertain (one arm scan) stay at the template;
 5. DOFs are scaled (the second trick): metres by 1 m and radians by pi, so all range over about
    [-1, 1], then by the number of transforms each moves (per-scan DOFs) or that number times the
    number of scans (global DOFs).
@@ -70,7 +72,12 @@ RADIAN_RANGE = np.pi
 """Radians per unit of a scaled angle or rotation-vector DOF."""
 PRIOR_FLOOR = 0.01
 """The bone prior's weight never drops below this share of ``bone_prior`` in the re-centred rounds
-(:func:`solve`): directions no marker determines stay held."""
+(:func:`solve`)."""
+PRIOR_SPREAD = 0.01
+"""Metres: a bone translation's prior is loosened only where the markers leave it at most this
+uncertain (a standard error, :func:`_marker_decided`); the others stay at the template, full weight.
+Measured: the quick virtual session's arm and shoulder bones have spreads of 2-9 mm, a session with
+a single arm scan centimetres to decimetres once its bones are judged jointly."""
 
 
 @dataclass(frozen=True)
@@ -382,6 +389,56 @@ def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float] | No
     return d_pose, d_shared, 0.5 * (lam * damping - g_dot)
 
 
+def _marker_curvature(problem: _Problem, params: Params) -> tuple[Array, float]:
+    """The marker term's Gauss-Newton curvature reduced to the globals ``(K, K)`` (scaled units),
+    and the residual's RMS per coordinate (metres).
+
+    Every scan's pose and every free local marker is eliminated, so a direction the poses or the
+    markers' local positions can absorb has no curvature: the markers do not decide it.
+    """
+    data = replace(problem, prior_weight=np.zeros_like(problem.prior_weight))
+    terms = _terms(data, params, jacobian=True)
+    normal = _normal_equations(data, terms)
+    k_count = problem.model.global_size
+    u_inv = np.linalg.pinv(normal.u, hermitian=True)
+    reduced = normal.v.copy()
+    for scans, cols in normal.groups:
+        w_g = normal.w[scans][:, :, cols]
+        reduced[np.ix_(cols, cols)] -= w_g.reshape(-1, cols.size).T @ (u_inv[scans] @ w_g).reshape(-1, cols.size)
+    h = reduced[:k_count, :k_count] - reduced[:k_count, k_count:] @ np.linalg.pinv(
+        reduced[k_count:, k_count:], hermitian=True) @ reduced[k_count:, :k_count]
+    sigma = float(np.sqrt(np.sum(terms.residual ** 2) / max(3 * int(problem.active.sum()), 1)))
+    return h, sigma
+
+
+def _marker_decided(problem: _Problem, params: Params, full: Array, loose: Array, limit: float) -> NDArray[np.bool_]:
+    """(K,) bool: the bone translation DOFs the markers pin to within ``limit`` metres, jointly.
+
+    A DOF's spread is the standard error the markers leave it, the residual's RMS over the square
+    root of the precision they add to it (``1 / [(H + P)^-1]_ii - P_ii``, ``H`` from
+    :func:`_marker_curvature`) with the other DOFs under their priors. The set is judged jointly:
+    starting from every DOF with a prior, those whose spread exceeds ``limit`` when the set's
+    priors are at their ``loose`` weight (``(K,)`` per metre; the rest at ``full``) leave it, until
+    none does; so two bones that trade against each other are not loosened together. Exact markers
+    give zero spread wherever they decide at all; a session with one arm scan leaves most of the
+    arm's bones centimetres uncertain.
+    """
+    h, sigma = _marker_curvature(problem, params)
+    scale = problem.global_scale
+    chosen = full > 0.0
+    while chosen.any():
+        prior = (np.where(chosen, loose, full) * scale) ** 2
+        inverse = np.linalg.pinv(h + np.diag(prior), hermitian=True)
+        gained = np.maximum(1.0 / np.maximum(np.diag(inverse), 1e-300) - prior, 0.0)
+        with np.errstate(divide="ignore"):
+            spread = np.where(gained > 0.0, sigma * scale / np.sqrt(np.where(gained > 0.0, gained, 1.0)), np.inf)
+        kept = chosen & (spread <= limit)
+        if np.array_equal(kept, chosen):
+            break
+        chosen = kept
+    return chosen
+
+
 def _split_shared(problem: _Problem, d_shared: Array) -> tuple[Array, Array]:
     k_count = problem.model.global_size if problem.solve_globals else 0
     d_local = np.zeros((len(problem.marker_joint), 3))
@@ -673,8 +730,9 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     toward the template that only decides where the markers cannot (0 is eq. 3 exactly). With
     skin markers some joint centres sit in flat valleys of eq. 3: on the virtual paper session the
     clavicle's centre drifts 0.4 m for 0.6 % of the cost without it. Then ``prior_rounds`` times
-    the prior is re-centred on the solution and its weight multiplied by ``prior_decay`` (never
-    below :data:`PRIOR_FLOOR` times ``bone_prior``), and the solve resumed, until no bone
+    the prior of the bone translations the markers decide (:func:`_marker_decided`) is re-centred
+    on the solution and its weight multiplied by ``prior_decay`` (never below
+    :data:`PRIOR_FLOOR` times ``bone_prior``), and the solve resumed, until no bone
     translation moves more than ``prior_tolerance`` metres in a round: the template's lengths
     steer the first solve out of a far start, the markers decide the answer (0 rounds: the
     template's pull stays, 8 to 17 mm on the upper arm of the virtual subject). ``max_iterations`` per
@@ -768,15 +826,24 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         params = replace(params, local=local)
     problem = replace(problem, active=seen, marker_free=np.ones(m_count, dtype=bool), global_scale=global_scale)
     params, it2, ok2 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
+    # Loosen the prior only where the markers decide (re-judged each round: as the loosened bones
+    # settle the misfit drops and more bones may qualify); elsewhere it stays at the template.
+    full = np.where(is_translation, bone_prior, 0.0)
+    loosen = np.zeros(model.global_size, dtype=bool)
     for k in range(prior_rounds if bone_prior > 0.0 else 0):
         before = params.glob.copy()
-        problem = replace(problem, prior_centre=before,
-                          prior_weight=np.where(is_translation, bone_prior * max(prior_decay ** (k + 1), PRIOR_FLOOR),
-                                                0.0))
+        chosen = _marker_decided(problem, params, full, full * PRIOR_FLOOR, PRIOR_SPREAD)
+        if not chosen.any():
+            break
+        weight = bone_prior * max(prior_decay ** (k + 1), PRIOR_FLOOR)
+        problem = replace(problem, prior_centre=np.where(chosen, before, glob),
+                          prior_weight=np.where(chosen, weight, full))
         params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
         it2, ok2 = it2 + it3, ok2 and ok3
-        if np.max(np.abs(np.where(is_translation, params.glob - before, 0.0)), initial=0.0) < prior_tolerance:
+        moved = np.max(np.abs(np.where(is_translation, params.glob - before, 0.0)), initial=0.0)
+        if moved < prior_tolerance and np.array_equal(chosen, loosen):
             break
+        loosen = chosen
 
     # Report.
     final = _terms(problem, params, jacobian=False)
