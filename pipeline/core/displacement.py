@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.core.raycast import RayCaster
+from pipeline.core.raykernels import nearer_valid_hits
 from pipeline.core.subdivision import Subdivision
 
 Array = NDArray[np.float64]
@@ -98,22 +99,13 @@ def cast_displacements(
     if not len(rays):
         return d, triangle
 
-    best_t = np.full(len(rays), np.inf)
-    for sign in (1.0, -1.0):
-        # The samples are not on the scan, so no self-hit offset is needed: a scan passing through a sample
-        # gives t ~ 0 in both directions, which is the right answer.
-        t, tri = caster.first_hits(o[rays], sign * unit[rays], t_max=limit[rays])
-        hit = tri >= 0
-        facing = np.full(len(rays), -np.inf)
-        facing[hit] = np.einsum("ij,ij->i", caster.face_normals[tri[hit]], unit[rays[hit]])
-        # float64 re-intersection may move t a hair past t_max or below 0 (RayCaster's docstring).
-        t = np.abs(t)
-        valid = hit & (t <= limit[rays]) & (facing > min_facing_cosine)
-        # Ties (the scan through the sample) keep the +n hit, which comes first.
-        better = valid & (t < best_t)
-        best_t[better] = t[better]
-        d[rays[better]] = sign * t[better]
-        triangle[rays[better]] = tri[better]
+    # The samples are not on the scan, so no self-hit offset is needed: a scan passing through a sample
+    # gives t ~ 0 in both directions, which is the right answer.
+    o_rays, unit_rays, limit_rays = o[rays], unit[rays], np.ascontiguousarray(limit[rays])
+    t_plus, tri_plus = caster.first_hits(o_rays, unit_rays, t_max=limit_rays)
+    t_minus, tri_minus = caster.first_hits(o_rays, -unit_rays, t_max=limit_rays)
+    d[rays], triangle[rays] = nearer_valid_hits(t_plus, tri_plus, t_minus, tri_minus, unit_rays, caster.face_normals,
+                                                limit_rays, min_facing_cosine)
     return d, triangle
 
 

@@ -30,6 +30,8 @@ import numpy as np
 from embreex import mesh_construction, rtcore_scene
 from numpy.typing import ArrayLike, NDArray
 
+from pipeline.core.raykernels import refined_hits
+
 SURFACE_EPSILON = 1e-5
 """Metres. A safe ``t_min`` for rays leaving a surface of body scale (about 100 times Embree's
 float32 resolution at 1 m from the origin, well below the 0.5 mm scanner noise)."""
@@ -146,20 +148,8 @@ class RayCaster:
         """
         o, d, lo, rays = self._embree(origins, directions, t_max, t_min)
         out = self._scene.run(**rays, query="INTERSECT", output=1)
-        triangle = np.asarray(out["primID"], dtype=np.int64)
-        triangle[np.asarray(out["geomID"]) < 0] = -1
-        t = np.full(len(o), np.inf)
-        hit = np.flatnonzero(triangle >= 0)
-        if len(hit):
-            n = self.face_normals[triangle[hit]]
-            denom = np.einsum("ij,ij->i", n, d[hit])
-            num = np.einsum("ij,ij->i", n, self._v0[triangle[hit]] - o[hit])
-            # Embree never reports a ray parallel to its triangle, but float64 can disagree with
-            # float32 exactly at grazing incidence; those rays keep Embree's float32 distance.
-            exact = denom != 0.0
-            t[hit[exact]] = num[exact] / denom[exact]
-            rough = hit[~exact]
-            t[rough] = lo[rough] + np.asarray(out["tfar"], dtype=np.float64)[rough]
+        t, triangle = refined_hits(out["primID"], out["geomID"], out["tfar"], np.ascontiguousarray(o),
+                                   np.ascontiguousarray(d), np.ascontiguousarray(lo), self.face_normals, self._v0)
         return t, triangle
 
     def occluded(
