@@ -14,7 +14,9 @@ Figures, each with its baseline run in the same process:
 * ``rays_per_second_per_core``: :func:`pipeline.core.displacement.cast_displacements` from the level-5 samples of
   the posed template to one scan (two rays a sample, Embree with float64 re-intersection), the process pinned to
   one CPU; baseline a naive numpy Moeller-Trumbore caster (every ray against every triangle) on a subset of the
-  rays, checked to give the same distances; ``ratio_vs_naive``.
+  rays, checked to give the same distances; ``ratio_vs_naive``. ``embree_only_rays_per_second``: Embree's
+  traversal alone on the same rays (the binding's ceiling), and ``share_of_embree_only`` the share of the cast's
+  time it takes.
 * ``fill_seconds_per_scan``: the thin-plate fill (eq. 4) at level 5 of the real hole patterns of a few scans with
   one :class:`~pipeline.core.thinplate.ThinPlate` (Laplacian built once, one factorisation per hole pattern);
   baseline ``fill_seconds_per_scan_rebuilt``: a new ThinPlate per scan; ``fill_ratio_vs_rebuilt``; and
@@ -129,6 +131,16 @@ def bench_rays(asset: Path) -> dict[str, Any]:
             repeats += 1
         seconds = (time.perf_counter() - started) / repeats
         rays = 2 * len(origins)  # along +n and -n
+        # The ceiling: Embree alone (embreex's loop of rtcIntersect1) on the same rays, no re-intersection.
+        unit_all = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+        queries = [{"vec_origins": origins.astype(np.float32), "vec_directions": (sign * unit_all).astype(np.float32),
+                    "dists": limit.astype(np.float32)} for sign in (1.0, -1.0)]
+        repeats, started = 0, time.perf_counter()
+        while repeats < 3 or time.perf_counter() - started < 2.0:
+            for query in queries:
+                caster._scene.run(**query, query="INTERSECT", output=1)
+            repeats += 1
+        embree_seconds = (time.perf_counter() - started) / repeats
         rng = np.random.default_rng(0)
         pick = rng.choice(len(origins), NAIVE_RAYS, replace=False)
         unit = normals[pick] / np.linalg.norm(normals[pick], axis=1, keepdims=True)
@@ -147,7 +159,8 @@ def bench_rays(asset: Path) -> dict[str, Any]:
     naive = 2 * NAIVE_RAYS / naive_seconds
     return {"rays_per_second_per_core": ours, "rays": rays, "scan": scan, "scan_triangles": len(triangles),
             "bvh_build_seconds": build_seconds, "naive_rays_per_second": naive, "naive_rays": 2 * NAIVE_RAYS,
-            "ratio_vs_naive": ours / naive, "naive_max_difference_m": agree}
+            "ratio_vs_naive": ours / naive, "naive_max_difference_m": agree,
+            "embree_only_rays_per_second": rays / embree_seconds, "share_of_embree_only": embree_seconds / seconds}
 
 
 def bench_fill(asset: Path) -> dict[str, Any]:
@@ -227,7 +240,9 @@ def run(work: Path | None = None, asset: Path | None = None) -> dict[str, Any]:
     asset = Path(asset).resolve()
     rays = bench_rays(asset)
     print(f"displace: {rays['rays_per_second_per_core'] / 1e6:.2f} M rays/s per core, naive numpy "
-          f"{rays['naive_rays_per_second']:.1f} rays/s: ratio {rays['ratio_vs_naive']:.3g}", file=sys.stderr)
+          f"{rays['naive_rays_per_second']:.1f} rays/s: ratio {rays['ratio_vs_naive']:.3g}; Embree alone "
+          f"{rays['embree_only_rays_per_second'] / 1e6:.2f} M rays/s ({rays['share_of_embree_only']:.0%} of the cast)",
+          file=sys.stderr)
     fill = bench_fill(asset)
     print(f"displace: fill {fill['fill_seconds_per_scan']:.2f} s per scan at level {fill['fill_level']}, rebuilt "
           f"per scan {fill['fill_seconds_per_scan_rebuilt']:.2f} s: ratio {fill['fill_ratio_vs_rebuilt']:.2f}",
