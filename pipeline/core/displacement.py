@@ -101,7 +101,10 @@ def cast_displacements(
 
     # The samples are not on the scan, so no self-hit offset is needed: a scan passing through a sample
     # gives t ~ 0 in both directions, which is the right answer.
-    o_rays, unit_rays, limit_rays = o[rays], unit[rays], np.ascontiguousarray(limit[rays])
+    if len(rays) == len(o):  # every sample castable (the usual case): no gathered copies
+        o_rays, unit_rays, limit_rays = np.ascontiguousarray(o), unit, np.ascontiguousarray(limit)
+    else:
+        o_rays, unit_rays, limit_rays = o[rays], unit[rays], np.ascontiguousarray(limit[rays])
     t_plus, tri_plus = caster.first_hits(o_rays, unit_rays, t_max=limit_rays)
     t_minus, tri_minus = caster.first_hits(o_rays, -unit_rays, t_max=limit_rays)
     d[rays], triangle[rays] = nearer_valid_hits(t_plus, tri_plus, t_minus, tri_minus, unit_rays, caster.face_normals,
