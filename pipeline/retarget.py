@@ -163,8 +163,10 @@ def _rotation(value: object, where: str, what: str) -> Array:
     if "axis" not in value or "degrees" not in value:
         raise InputError(where, f"{what} needs both axis and degrees")
     axis = _vector(value["axis"], where, f"{what}.axis")
-    if np.linalg.norm(axis) < 1e-9:
+    scale = float(np.abs(axis).max())  # divided out first: the norm of a huge axis must not overflow
+    if scale == 0.0 or scale * float(np.linalg.norm(axis / scale)) < 1e-9:
         raise InputError(where, f"{what}.axis must not be zero")
+    axis = axis / scale
     if not _finite(value["degrees"]):
         raise InputError(where, f"{what}.degrees must be a finite number, got {value['degrees']!r}"[:200])
     return quat_to_matrix(quat_from_axis_angle(axis, math.radians(float(value["degrees"]))))

@@ -9,6 +9,7 @@ The formats are documented in ``docs/file-formats.md``.
 from __future__ import annotations
 
 import csv
+import io
 import math
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -18,6 +19,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from pipeline.errors import InputError
+from pipeline.formats.files import read_input_text
 from pipeline.poses import DATASETS, validated_pose
 from pipeline.templates import SKELETON_TEMPLATE, load_joint_graph, read_toml
 
@@ -100,6 +102,8 @@ def _validated(model: type[_Strict], doc: dict, path: Path) -> Any:
         if err["type"] == "missing":
             raise InputError(path, f"key '{loc}': required key is missing") from None
         got = err.get("input")
+        if err["type"] == "value_error":  # our own validators' messages already show the value
+            raise InputError(path, f"key '{loc}': {err['ctx']['error']}") from None
         shown = "" if isinstance(got, dict | list) else f" (got {got!r})"
         raise InputError(path, f"key '{loc}': {err['msg']}{shown}") from None
 
@@ -266,11 +270,11 @@ def read_labels(path: Path, markerset: MarkerSet) -> dict[str, np.ndarray]:
     """
     known = set(markerset.labels)
     out: dict[str, np.ndarray] = {}
+    reader = csv.reader(io.StringIO(read_input_text(path), newline=""))
     try:
-        with open(path, newline="") as handle:
-            rows = list(csv.reader(handle))
-    except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror}") from None
+        rows = list(reader)
+    except csv.Error as exc:  # a NUL byte, an unclosed quote at the end, a field over csv's size limit
+        raise InputError(f"{path}:{reader.line_num}", f"not a readable CSV row: {exc}") from None
     if not rows or [c.strip() for c in rows[0]] != ["label", "x", "y", "z"]:
         raise InputError(f"{path}:1", "expected the header 'label,x,y,z'")
     for line, row in enumerate(rows[1:], start=2):

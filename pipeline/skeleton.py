@@ -164,10 +164,12 @@ def load_skeleton(path: str | Path = SKELETON_TEMPLATE, markers: Mapping[str, st
             if "axis" not in entry:
                 raise InputError(where, "an axis joint needs an axis (its default direction, parent frame)")
             raw = _vector(entry["axis"], where, "axis")
-            norm = math.sqrt(sum(c * c for c in raw))
-            if norm < 1e-9:
+            scale = max(abs(c) for c in raw)  # divided out first: the norm of a huge axis must not overflow
+            unit = [c / scale for c in raw] if scale else [0.0, 0.0, 0.0]
+            norm = math.hypot(*unit)
+            if scale * norm < 1e-9:
                 raise InputError(where, "axis must not be zero")
-            axis = (raw[0] / norm, raw[1] / norm, raw[2] / norm)
+            axis = (unit[0] / norm, unit[1] / norm, unit[2] / norm)
         elif "axis" in entry:
             raise InputError(where, f"only axis joints take an axis (this one is '{node.kind}')")
         joints[node.name] = SkeletonJoint(node.name, node.parent, node.kind, translation,

@@ -37,6 +37,9 @@ def read_toml(path: Path) -> dict:
         raise InputError(path, "file not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(path, f"not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:  # tomllib decodes the whole file first
+        line = exc.object[: exc.start].count(b"\n") + 1
+        raise InputError(f"{path}:{line}", f"not UTF-8 text (byte {exc.start}), so not valid TOML") from None
     except OSError as exc:
         raise InputError(path, f"cannot read: {exc.strerror}") from None
 
@@ -62,6 +65,8 @@ def load_joint_graph(path: Path = SKELETON_TEMPLATE) -> tuple[JointSpec, ...]:
             raise InputError(where, f"joint name must be an identifier, got {name!r}")
         if name in seen:
             raise InputError(where, f"joint '{name}' is declared twice")
+        if parent is not None and not isinstance(parent, str):
+            raise InputError(where, f"joint '{name}': parent must be a joint name, got {parent!r}")
         if kind not in JOINT_KINDS:
             raise InputError(where, f"joint '{name}': kind must be one of {', '.join(JOINT_KINDS)}, got {kind!r}")
         if parent is None:
@@ -70,7 +75,7 @@ def load_joint_graph(path: Path = SKELETON_TEMPLATE) -> tuple[JointSpec, ...]:
         elif parent == name:
             raise InputError(where, f"joint '{name}' is its own parent (a cycle)")
         elif parent not in seen:
-            known = {e.get("name") for e in entries if isinstance(e, dict)}
+            known = {e.get("name") for e in entries if isinstance(e, dict) and isinstance(e.get("name"), str)}
             reason = "is declared after it (or the joints form a cycle)" if parent in known else "is unknown"
             raise InputError(where, f"joint '{name}': parent '{parent}' {reason}")
         seen.add(name)

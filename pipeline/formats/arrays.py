@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import os
 import zipfile
+import zlib
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -37,9 +38,15 @@ def write_npz(path: str | os.PathLike[str], arrays: Mapping[str, np.ndarray]) ->
 def read_npz(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """All arrays of a ``.npz`` file; a missing or corrupt file is an InputError naming it."""
     try:
-        with np.load(Path(path), allow_pickle=False) as data:
-            return {name: data[name] for name in data.files}
+        # Opened here, not by numpy.load, which leaves its handle open when the zip directory is damaged.
+        with open(Path(path), "rb") as handle:
+            data = np.load(handle, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise InputError(path, "not a .npz file (a single .npy array)")
+            with data:
+                return {name: data[name] for name in data.files}
     except FileNotFoundError:
         raise InputError(path, "file not found") from None
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise InputError(path, f"not a readable .npz file: {exc}") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError, MemoryError) as exc:
+        # zipfile and numpy.lib.format report damaged members, headers and data through all of these.
+        raise InputError(path, f"not a readable .npz file: {exc or type(exc).__name__}") from None

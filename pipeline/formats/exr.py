@@ -58,6 +58,9 @@ renderer's half-texel rounding and a first MIP level's 2x2 box."""
 
 CHANNELS = ("displacement", "coverage")
 
+MAX_LEVEL = 16
+"""The finest subdivision level an atlas may declare (65,537 samples a tile side; posable writes 3 to 6)."""
+
 # Renderer copies get a fixed DateTime: make_texture stamps the current time otherwise, and the same atlas
 # must give the same bytes (ARCHITECTURE §2). The date is the one arrays.py stamps into .npz entries.
 _FIXED_DATETIME = "1980:01:01 00:00:00"
@@ -275,7 +278,7 @@ def _read(path: str | os.PathLike[str]) -> tuple[dict[str, Any], AtlasLayout, di
         with OpenEXR.File(str(where), separate_channels=True) as exr:
             header = dict(exr.header())
             images = {name: np.asarray(ch.pixels) for name, ch in exr.channels().items()}
-    except RuntimeError as err:
+    except (RuntimeError, ValueError, OSError) as err:  # ValueError: a damaged header (bad UTF-8, no parts)
         raise InputError(where, f"not a readable OpenEXR file ({err})") from None
     for key, kind in _ATTRS.items():
         if not isinstance(header.get(key), kind):
@@ -283,6 +286,8 @@ def _read(path: str | os.PathLike[str]) -> tuple[dict[str, Any], AtlasLayout, di
                                     "(not a posable displacement atlas?)")
     if header["posable:format"] != EXR_FORMAT:
         raise InputError(where, f"atlas format {header['posable:format']}, this posable reads format {EXR_FORMAT}")
+    if not 0 <= header["posable:level"] <= MAX_LEVEL:  # 2^level must not be computed for a damaged level
+        raise InputError(where, f"header attribute posable:level is {header['posable:level']}, expected 0..{MAX_LEVEL}")
     try:
         layout = AtlasLayout(header["posable:faceCount"], header["posable:level"], header["posable:gutter"])
     except ValueError as err:

@@ -25,6 +25,7 @@ written atomically through :func:`pipeline.asset.atomic_path`.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -124,8 +125,13 @@ def read_ply(
     try:
         # plyfile wraps a binary handle of an ASCII file in a text wrapper it never closes, so
         # ASCII files are opened in text mode here.
-        ascii_format = _header_format(path) == b"ascii"
-        with open(path, encoding="ascii", newline="") if ascii_format else open(path, "rb") as handle:
+        ascii_format = check_ply_header(path) == b"ascii"
+        with (
+            open(path, encoding="ascii", newline="") if ascii_format else open(path, "rb") as handle,
+            warnings.catch_warnings(),
+        ):
+            # numpy warns (on stderr) about an ASCII element of zero rows; an empty element is no problem here.
+            warnings.filterwarnings("ignore", message="loadtxt: input contained no data", category=UserWarning)
             # Fixed-length lists let plyfile map the face block in one piece (and check that
             # every face really has three corners) instead of parsing it face by face.
             data = plyfile.PlyData.read(handle, known_list_len={"face": dict.fromkeys(_FACE_LISTS, 3)})
@@ -133,22 +139,42 @@ def read_ply(
     except plyfile.PlyElementParseError as exc:
         reason = "faces must be triangles" if "list length" in exc.message else str(exc)
         raise InputError(path, f"malformed PLY: {reason}") from None
-    except (plyfile.PlyParseError, ValueError, TypeError, IndexError, OSError) as exc:
+    except (plyfile.PlyParseError, ValueError, TypeError, IndexError, OverflowError, OSError, MemoryError) as exc:
         # plyfile reports a garbled header or body through several exception types; all of
         # them mean the same thing here: this file is not a readable PLY.
         raise InputError(path, f"not a readable PLY file: {exc or type(exc).__name__}") from None
     return points, faces, colours, tuple(data.comments)
 
 
-def _header_format(path: Path) -> bytes:
-    """The word after ``format`` in the header (b"" if there is none in the first 64 KiB)."""
+def check_ply_header(path: Path) -> bytes:
+    """The word after ``format`` in the header (b"" if there is none in the first 64 KiB).
+
+    Raises an InputError for a file that does not start with ``ply`` and for an element count that
+    the file is too short to hold (every row takes at least a byte), before plyfile allocates it.
+    """
     with open(path, "rb") as handle:
-        head = handle.read(65536).split(b"end_header", 1)[0]
-    for line in head.splitlines():
+        head = handle.read(65536)
+    if head.split(b"\n", 1)[0].rstrip(b"\r") != b"ply":
+        raise InputError(path, "not a PLY file (the first line is not 'ply')")
+    size = path.stat().st_size
+    found = b""
+    for line in head.split(b"end_header", 1)[0].splitlines():
         words = line.split()
         if len(words) >= 2 and words[0] == b"format":
-            return words[1]
-    return b""
+            found = found or words[1]
+        elif (
+            len(words) == 3
+            and words[0] == b"element"
+            and words[2].isdigit()
+            and (len(words[2]) > 20 or int(words[2]) > size)
+        ):
+            name, count = (w.decode("ascii", "replace")[:40] for w in words[1:])
+            raise InputError(
+                path,
+                f"truncated or damaged PLY: the header declares {count} '{name}' elements, "
+                f"more than its {size} bytes can hold",
+            )
+    return found
 
 
 def _arrays(

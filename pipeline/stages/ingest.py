@@ -22,6 +22,8 @@ from pipeline.session import ScanSpec
 NAME = "ingest"
 BODY_SIZE_RANGE_M = (0.2, 4.0)
 """The largest extent of a scan of (part of) a person, metres; 100x off means wrong units."""
+ZERO_HEIGHT = 1e-6
+"""A face lower than this times the largest coordinate has zero area (float32 resolves about 6e-8)."""
 
 
 @dataclass(frozen=True)
@@ -49,10 +51,14 @@ def checked_scan(path: Path, points: np.ndarray, faces: np.ndarray, colours: np.
         raise InputError(path, f"face indices out of range 0..{len(points) - 1}")
     corners = points[faces]
     area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-    degenerate = area2 <= 1e-12 * max(float(np.ptp(points, axis=0).max()), 1e-30) ** 2
+    longest = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+    # Zero area within the coordinates' precision: a face whose height (area2 / longest edge) is under
+    # ~8 float32 steps of the largest coordinate has collinear or coincident corners, its normal is noise.
+    degenerate = area2 <= ZERO_HEIGHT * max(float(np.abs(points).max()), 1e-30) * longest
     if degenerate.any():
         first = int(np.argmax(degenerate))
-        raise InputError(path, f"{int(degenerate.sum())} faces have zero area (first: face {first})")
+        raise InputError(path, f"{int(degenerate.sum())} faces have zero area (first: face {first}, its corners are "
+                               "collinear or coincident)")
     unique = np.unique(np.sort(faces, axis=1), axis=0)
     if len(unique) != len(faces):
         raise InputError(path, f"{len(faces) - len(unique)} faces are duplicates of others")
