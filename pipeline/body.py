@@ -1155,6 +1155,9 @@ class PosableBody:
             w = self._group_weights(self._geometry(self.data.atlas_level), blend)[:, lv.atlas_index]
             lv.weights[blend] = w
             return w
+        if not self.groups:  # the reference scan alone: no data set to blend, the reference everywhere
+            lv.weights[blend] = np.zeros((0, len(lv.bind_positions)))
+            return lv.weights[blend]
         xs = self._side_coordinate(lv)
         h = 0.5 * self.blend_width
         masks = []
