@@ -303,10 +303,10 @@ def read_body_data(asset_dir: str | Path) -> BodyData:
         face_datasets=cage.face_datasets, point_names=cage.point_names, atlas_level=cage.atlas_level,
         examples=tuple(examples), marker_labels=tuple(rig["marker_labels"]),
         marker_joints=tuple(rig["marker_joints"]), local_markers=np.asarray(rig["local_markers"], dtype=np.float64),
-        underdetermined=_pairs(rig["report"].get("underdetermined", ())))
+        underdetermined=underdetermined_pairs(rig["report"].get("underdetermined", ())))
 
 
-def _pairs(entries: Any) -> tuple[tuple[str, str], ...]:
+def underdetermined_pairs(entries: Any) -> tuple[tuple[str, str], ...]:
     """``"scan:joint"`` strings of the solve report as pairs."""
     out = []
     for entry in entries or ():
@@ -989,6 +989,27 @@ class _Level:
 # The body
 
 
+
+def undetermined_examples(datasets: Mapping[str, str], underdetermined: Sequence[tuple[str, str]]
+                          ) -> dict[str, tuple[str, ...]]:
+    """``scan -> joints``: the examples whose pose the solve could not determine on their own data set's joints.
+
+    ``datasets``: each example scan's data set; ``underdetermined``: the solve report's ``(scan, joint)`` pairs.
+    Such an example's pose there is a guess, so the body leaves it out of its data set (``drop_underdetermined``)
+    and ``evaluate`` reports its displacement apart from the others'.
+    """
+    out: dict[str, tuple[str, ...]] = {}
+    for scan, dataset in datasets.items():
+        if dataset not in ps.DATASET_JOINTS:
+            continue
+        spec = ps.DATASET_JOINTS[dataset]
+        own = {f"l_{j}" if spec.sided else j for j in spec.quaternion + spec.axis}
+        bad = tuple(sorted(j for s, j in underdetermined if s == scan and j in own))
+        if bad:
+            out[scan] = bad
+    return out
+
+
 class PosableBody:
     """The posable model of an asset (module docstring). Build with :meth:`load` or :meth:`from_data`.
 
@@ -1076,16 +1097,7 @@ class PosableBody:
 
     def _dropped(self) -> dict[str, tuple[str, ...]]:
         """Examples whose pose the solve could not determine on their data set's joints, with those joints."""
-        out: dict[str, tuple[str, ...]] = {}
-        for e in self.data.examples:
-            if e.dataset not in ps.DATASET_JOINTS:
-                continue
-            spec = ps.DATASET_JOINTS[e.dataset]
-            own = {f"l_{j}" if spec.sided else j for j in spec.quaternion + spec.axis}
-            bad = tuple(sorted(j for scan, j in self.data.underdetermined if scan == e.scan and j in own))
-            if bad:
-                out[e.scan] = bad
-        return out
+        return undetermined_examples({e.scan: e.dataset for e in self.data.examples}, self.data.underdetermined)
 
     def _make_groups(self) -> tuple[Group, ...]:
         names = self.data.joint_names

@@ -93,3 +93,18 @@ def test_parts_name_the_rings_and_share_the_filled_error(case) -> None:
     assert sum(shares) == pytest.approx(1.0)
     assert result["per_part"]["top"]["coverage"] == 0.0  # the top face lies in the cap z > 0.5, a hole
     assert result["per_part"]["top"]["filled_mean_mm"] == pytest.approx(2.0, abs=0.07)
+
+
+def test_examples_with_undetermined_poses_are_pooled_apart() -> None:
+    from pipeline.body import undetermined_examples
+
+    good = (np.full(10, 0.001), np.arange(10) < 5)  # 1 mm everywhere, half filled
+    guessed = (np.full(10, 0.1), np.arange(10) < 5)  # 100 mm: its arm was posed from two markers
+    excluded = undetermined_examples({"good": "arm", "guessed": "arm", "torso": "torso"},
+                                     [("guessed", "l_elbow"), ("torso", "l_elbow"), ("good", "nope")])
+    assert excluded == {"guessed": ("l_elbow",)}  # the torso set does not own the elbow
+    result = summarise({"good": good, "guessed": guessed}, excluded=excluded)
+    assert result["filled_error_mm"]["mean"] == pytest.approx(1.0)
+    assert result["filled_error_all_mm"]["mean"] == pytest.approx(50.5)
+    assert result["samples"] == {"measured": 5, "filled": 5}
+    assert result["excluded"] == {"guessed": ["l_elbow"]} and set(result["per_scan"]) == {"good", "guessed"}

@@ -67,24 +67,31 @@ def sample_parts(faces: NDArray[np.int64], point_names: Sequence[str], grids: ND
 
 
 def summarise(per_example: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_]]],
-              parts: tuple[NDArray[np.int64], list[str]] | None = None) -> dict[str, Any]:
+              parts: tuple[NDArray[np.int64], list[str]] | None = None,
+              excluded: dict[str, tuple[str, ...]] | None = None) -> dict[str, Any]:
     """The section's figures from each example's ``(errors (N,) metres, measured (N,) bool)`` (see :func:`section`);
-    with ``parts`` (:func:`sample_parts`), also ``per_part``."""
+    with ``parts`` (:func:`sample_parts`), also ``per_part``. The pooled figures leave out the ``excluded`` examples
+    (``scan -> joints`` whose pose the solve could not determine); ``*_all_mm`` pool every example."""
+    excluded = excluded or {}
     coverage = {name: float(m.mean()) for name, (_, m) in per_example.items()}
-    measured = np.concatenate([e[m] for e, m in per_example.values()]) if per_example else np.zeros(0)
-    filled = np.concatenate([e[~m] for e, m in per_example.values()]) if per_example else np.zeros(0)
+    used = {name: em for name, em in per_example.items() if name not in excluded}
+
+    def pooled(examples: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_]]], want: bool) -> NDArray[np.float64]:
+        return np.concatenate([e[m == want] for e, m in examples.values()]) if examples else np.zeros(0)
+
+    measured, filled = pooled(used, True), pooled(used, False)
     per_scan = {}
     for name, (e, m) in per_example.items():
         ms, fs = _stats(e[m]), _stats(e[~m])
         per_scan[name] = {"coverage": coverage[name], "measured_mean_mm": ms["mean"], "measured_p95_mm": ms["p95"],
                           "filled_mean_mm": fs["mean"], "filled_p95_mm": fs["p95"],
                           "filled_max_mm": float(e[~m].max() * 1000.0) if (~m).any() else None}
-    values = list(coverage.values())
+    values = [coverage[name] for name in used]
     out_parts: dict[str, Any] = {}
-    if parts is not None and per_example:
+    if parts is not None and used:
         part, names = parts
-        errors = np.stack([e for e, _ in per_example.values()])
-        seen = np.stack([m for _, m in per_example.values()])
+        errors = np.stack([e for e, _ in used.values()])
+        seen = np.stack([m for _, m in used.values()])
         total_filled = float(errors[~seen].sum()) or 1.0
         for k, name in enumerate(names):
             e, m = errors[:, part == k], seen[:, part == k]
@@ -97,6 +104,9 @@ def summarise(per_example: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_
         "measured_error_mm": _stats(measured),
         "filled_error_mm": _stats(filled),
         "samples": {"measured": len(measured), "filled": len(filled)},
+        "measured_error_all_mm": _stats(pooled(per_example, True)),
+        "filled_error_all_mm": _stats(pooled(per_example, False)),
+        "excluded": {name: list(joints) for name, joints in excluded.items() if name in per_example},
         "per_scan": per_scan,
         **({"per_part": out_parts} if parts is not None else {}),
     }
@@ -112,7 +122,14 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     ``filled_mean_mm``, ``filled_p95_mm``, ``filled_max_mm``; ``per_part.<part>`` (:func:`sample_parts`, pooled over
     the examples): ``coverage``, ``measured_mean_mm``, ``filled_mean_mm``, ``filled_error_share`` (its share of
     the summed filled error: where the filled error comes from).
+
+    The pooled figures (coverage, errors, parts) are over the examples the posable body uses: an example whose
+    pose the solve could not determine on its own data set's joints (too few markers seen,
+    :func:`pipeline.body.undetermined_examples`) is listed in ``excluded`` (``scan -> joints``) and left out of
+    them, as the body leaves it out of its data set; its displacement there was cast from a guessed pose.
+    ``measured_error_all_mm`` and ``filled_error_all_mm`` pool every example; ``per_scan`` lists every example.
     """
+    from pipeline.body import underdetermined_pairs, undetermined_examples
     from pipeline.stages.displace import cage_subdivision, example_samples
     from pipeline.usd.cage import read_cage
     from pipeline.usd.skeleton import read_skeleton
@@ -128,10 +145,12 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
         errors = displaced_errors(ex["positions"], ex["normals"], ex["displacement"], truth, triangles)
         per_example[scan.name] = (errors, ex["measured"])
         level = ex["level"]
+    excluded = undetermined_examples({s.name: s.dataset for s in session.scans},
+                                     underdetermined_pairs(rig["report"].get("underdetermined", ())))
     if level is None:
-        return summarise(per_example)
+        return summarise(per_example, excluded=excluded)
     grids = cage_subdivision(cage.faces, len(cage.points)).face_grids(level)
-    return summarise(per_example, sample_parts(cage.faces, cage.point_names, grids))
+    return summarise(per_example, sample_parts(cage.faces, cage.point_names, grids), excluded)
 
 
 def _mm(value: float | None) -> str:
@@ -143,4 +162,6 @@ def rows(s: dict[str, Any]) -> list[tuple[str, str]]:
             ("displaced surface error, measured, mean / p95 (mm)",
              f"{_mm(s['measured_error_mm']['mean'])} / {_mm(s['measured_error_mm']['p95'])}"),
             ("displaced surface error, filled, mean / p95 (mm)",
-             f"{_mm(s['filled_error_mm']['mean'])} / {_mm(s['filled_error_mm']['p95'])}")]
+             f"{_mm(s['filled_error_mm']['mean'])} / {_mm(s['filled_error_mm']['p95'])}"),
+            ("examples left out (pose undetermined); filled mean with them (mm)",
+             f"{len(s.get('excluded', {}))}; {_mm(s.get('filled_error_all_mm', {}).get('mean'))}")]
