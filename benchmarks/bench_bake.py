@@ -12,7 +12,8 @@ retarget, ``PosableBody.evaluate_many`` per frame, normals, the skeleton animati
 
 Baseline, in the same run: ``UsdSkel.BakeSkinning`` of a linear-blend-skinned mesh with the same point count (the
 level-L samples in the bind pose, 4 influences each; :func:`benchmarks.bench_posespace._usdskel_stage`) over the
-same frames, baked in memory and exported to ``.usdc`` (``usdskel_frames_per_second``). Also the bytes per baked
+same frames, baked in memory and exported to ``.usdc`` (``usdskel_frames_per_second``; ``ratio_vs_usdskel_*``: the
+bake's frames per second over it, cold with two workers, and warm with one and two). Also the bytes per baked
 frame and the peak resident memory of a serial bake in a child process (``memory_peak_mib``). Wall times on
 a shared machine: the neighbours' load counts too.
 
@@ -135,6 +136,8 @@ def run(work: Path) -> dict:
             out[f"bytes_per_frame_{key}"] = sum(len(b) for b in serial.values()) / frames
             out[f"usdskel_frames_per_second_{key}"] = skel["frames_per_second"]
             out[f"ratio_vs_usdskel_{key}"] = frames / cold2 / skel["frames_per_second"]
+            out[f"ratio_vs_usdskel_{key}_1worker_warm"] = frames / warm / skel["frames_per_second"]
+            out[f"ratio_vs_usdskel_{key}_2workers_warm"] = frames / warm2 / skel["frames_per_second"]
             out[key] = {"frames": frames, "points": skel["points"], "seconds_1worker": cold,
                         "seconds_1worker_warm": warm, "seconds_2workers": cold2, "seconds_2workers_warm": warm2,
                         "dask_equals_serial": same, "usdskel": skel}

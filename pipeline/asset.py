@@ -27,6 +27,8 @@ import fcntl
 import hashlib
 import json
 import os
+import re
+import shutil
 import uuid
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -77,19 +79,29 @@ def write_text_atomically(path: str | os.PathLike[str], text: str) -> None:
 
 
 def remove_stale_temporaries(folder: str | os.PathLike[str]) -> list[Path]:
-    """Delete temporary files that a killed process left in ``folder`` (recursively).
+    """Delete temporary files and folders that a killed process left in ``folder`` (recursively).
 
-    Only names made by :func:`atomic_path` are touched. Call it while holding the asset lock, so
-    no live writer's temporary file is removed. Returns the removed paths.
+    Only names made by :func:`atomic_path` (and by USD and OpenImageIO beside them, which keep its
+    prefix) and private scratch folders named the same way (``.<what>.tmp-<pid>-<id>``: a stitch, a
+    Dask cluster's scratch space) are touched, except this process's own (a local cluster it started
+    for an earlier stage). Call it while holding the asset lock, so no live writer's temporary file is
+    removed. Returns the removed paths.
     """
-    removed = []
+    removed: list[Path] = []
     root = Path(folder)
     if not root.is_dir():
         return removed
+    own = re.compile(rf"{re.escape(_TEMP_MARK)}{os.getpid()}-")
     for candidate in sorted(root.rglob(f".*{_TEMP_MARK}*")):
-        if candidate.is_file():
-            candidate.unlink()
-            removed.append(candidate)
+        if any(parent in removed for parent in candidate.parents) or own.search(candidate.name):
+            continue  # inside a scratch folder removed already, or this process's own
+        if candidate.is_dir() and not candidate.is_symlink():
+            shutil.rmtree(candidate, ignore_errors=True)
+        elif candidate.is_file() or candidate.is_symlink():
+            candidate.unlink(missing_ok=True)
+        else:
+            continue
+        removed.append(candidate)
     return removed
 
 
@@ -255,16 +267,26 @@ class AssetLayout:
         return self.root / "pictures"
 
 
+def checked_layout(root: str | os.PathLike[str], session_dir: str | os.PathLike[str]) -> AssetLayout:
+    """The layout of asset folder ``root`` for ``session_dir``, refused (InputError) inside the session folder.
+
+    Writes nothing, so it can run before the asset's lock is taken (the lock file lives in the asset folder).
+    """
+    layout = AssetLayout(Path(root).resolve())
+    session = Path(session_dir).resolve()
+    if layout.root == session or session in layout.root.parents:
+        raise InputError(layout.root, "the asset folder must not be inside the session folder (inputs are read-only)")
+    return layout
+
+
 def init_asset(root: str | os.PathLike[str], session_dir: str | os.PathLike[str]) -> AssetLayout:
     """Create (or reopen) an asset folder bound to ``session_dir``; returns its layout.
 
     An existing asset built from a different session is refused, so two sessions never mix
     in one folder.
     """
-    layout = AssetLayout(Path(root).resolve())
+    layout = checked_layout(root, session_dir)
     session = Path(session_dir).resolve()
-    if layout.root == session or session in layout.root.parents:
-        raise InputError(layout.root, "the asset folder must not be inside the session folder (inputs are read-only)")
     if layout.record.is_file():
         bound = Path(read_asset_record(layout)["session"])
         if bound != session:
@@ -284,7 +306,9 @@ def read_asset_record(layout: AssetLayout) -> dict[str, Any]:
         record = json.loads(layout.record.read_text())
     except (OSError, ValueError) as exc:
         raise InputError(layout.record, f"unreadable asset record: {exc}") from None
-    if record.get("format") != ASSET_FORMAT or "session" not in record:
+    if not isinstance(record, dict):
+        raise InputError(layout.record, f"unreadable asset record: expected a JSON object, got {type(record).__name__}")
+    if record.get("format") != ASSET_FORMAT or not isinstance(record.get("session"), str):
         raise InputError(layout.record, f"unsupported asset record (format {record.get('format')!r})")
     return record
 
@@ -296,30 +320,95 @@ def open_asset(root: str | os.PathLike[str]) -> tuple[AssetLayout, Path]:
 
 
 @contextlib.contextmanager
-def asset_lock(layout: AssetLayout, wait: bool = False) -> Iterator[None]:
-    """Hold an exclusive lock on the asset for a build; a second build fails with BusyError.
+def asset_lock(layout: AssetLayout, wait: bool = False, shared: bool = False,
+               holder: str = "posable") -> Iterator[None]:
+    """Hold the asset's lock: exclusively for a stage (a second run fails with BusyError), or ``shared``.
 
     The lock is an ``flock`` on ``.posable.lock``: the kernel releases it when the process dies,
     so a crashed build never leaves the asset locked. With ``wait`` the caller blocks instead.
-    Stale temporary files are removed once the lock is held.
+    Stages hold it exclusively; bakes hold it ``shared`` (they read the composed asset and write only
+    ``anim/<take>/``, which has its own locks), so bakes of several takes, and a farm's tasks, run side by
+    side, while no stage rewrites what a bake reads, nor removes a bake's temporary files. ``holder`` says
+    what the exclusive holder runs (e.g. ``posable compose``); a refused run names it with its pid.
+    Stale temporary files are removed once the exclusive lock is held.
     """
     layout.root.mkdir(parents=True, exist_ok=True)
     with open(layout.lock, "a+") as handle:
         try:
-            fcntl.flock(handle, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+            fcntl.flock(handle, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | (0 if wait else fcntl.LOCK_NB))
         except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "another process"
-            raise BusyError(f"{layout.root}: another posable run holds the asset ({holder}); "
-                            "wait for it or stop it") from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"pid {os.getpid()}")
-        handle.flush()
-        try:
-            remove_stale_temporaries(layout.root)
-            yield
-        finally:
+            raise BusyError(f"{layout.root}: another posable run holds the asset ({lock_holders(handle)}); "
+                            "wait for it (--wait) or stop it") from None
+        if not shared:
             handle.seek(0)
             handle.truncate()
+            handle.write(f"pid {os.getpid()} ({holder})")
+            handle.flush()
+        try:
+            if not shared:
+                remove_stale_temporaries(layout.root)
+            yield
+        finally:
+            if not shared:
+                handle.seek(0)
+                handle.truncate()
             fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def lock_holders(handle: Any) -> str:
+    """Who holds the ``flock`` of the open lock file ``handle``: ``"pid N: what it runs"``, comma-separated.
+
+    The holders are read from ``/proc/locks`` (Linux), which is right even for shared holders and after a holder
+    was killed; what each runs is the description an exclusive holder wrote into the file, or its command line.
+    Elsewhere, the file's description alone, or ``"another process"``.
+    """
+    handle.seek(0)
+    recorded = handle.read().strip()
+    pids = _flock_pids(os.fstat(handle.fileno()))
+    if pids is None:
+        return recorded or "another process"
+    described = []
+    for pid in pids:
+        m = re.fullmatch(rf"pid {pid}(?: \((.*)\))?", recorded)
+        described.append(f"pid {pid}: {m.group(1) if m and m.group(1) else _command_line(pid)}")
+    return ", ".join(described) or recorded or "another process"
+
+
+def _flock_pids(st: os.stat_result) -> list[int] | None:
+    """Pids holding an ``flock`` on the file of ``st`` (waiters excluded), from ``/proc/locks``; None without it."""
+    try:
+        text = Path("/proc/locks").read_text()
+    except OSError:
+        return None
+    device = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    exact, same_inode = [], []
+    for line in text.splitlines():
+        fields = line.split()
+        if len(fields) < 6 or fields[1] != "FLOCK":  # "N: -> FLOCK ..." lines are waiters
+            continue
+        try:
+            pid, where = int(fields[4]), fields[5]
+        except ValueError:
+            continue
+        if where == device:
+            exact.append(pid)
+        elif where.rsplit(":", 1)[-1] == str(st.st_ino):  # a file system that reports another device number
+            same_inode.append(pid)
+    return list(dict.fromkeys(exact or same_inode))
+
+
+def _command_line(pid: int) -> str:
+    """A short form of process ``pid``'s command line (``posable bake ASSET ...``), or ``"running"``."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+    except OSError:
+        return "running"
+    argv = [a for a in argv if a]
+    if len(argv) > 1 and Path(argv[0]).name.startswith("python"):
+        argv = argv[1:]
+        if argv[:2] == ["-m", "pipeline.cli"]:
+            argv = ["posable", *argv[2:]]
+    if argv:
+        argv[0] = Path(argv[0]).name
+    text = " ".join(argv) or "running"
+    return text if len(text) <= 160 else text[:157] + "..."

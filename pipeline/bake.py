@@ -2,8 +2,9 @@
 
 A take (BVH through a retarget map, or TRC/C3D markers solved by IK: :func:`pipeline.motion.load_motion`) is a pose
 per frame of the solved skeleton. Each frame's pose goes through :class:`pipeline.body.PosableBody` with the model
-the asset was composed with (``knn``, k = 8, at the asset's surface level, as recorded in the payload), one frame
-at a time (so a frame's points never depend on how the take was cut into chunks), and the frames are written as
+the asset was composed with (``knn``, k = 8, at the asset's surface level, as recorded in the payload), each pose
+evaluated on its own (so a frame's points never depend on how the take was cut into chunks), and the frames are
+written, with their normals and extents from one compiled pass (:mod:`pipeline.core.meshkernels`), as
 time samples into one layer per chunk, ``anim/<take>/<take>.<first>-<last>.usdc``, atomically. Then
 ``UsdUtils.StitchClips`` gathers the chunks into ``anim/<take>/<take>.usda`` (value clips) and ``shot.usda``
 references the asset and plays them (:mod:`pipeline.usd.clips`).
@@ -26,7 +27,10 @@ layers it was baked from (skeleton, cage, examples, the composed interface and p
 motion file and of the retarget map, the body's settings and its own frame range. A chunk whose stamp matches is
 not baked again; a chunk of the same range whose inputs changed is rebaked; ``--stitch`` treats it as missing.
 
-Locking: ``anim/<take>/.bake.lock`` (``flock``). A full bake or a stitch holds it exclusively; a ``--frames``
+Locking: the asset's own lock (``.posable.lock``), shared, for the whole bake: bakes run side by side, but no stage
+(a ``posable compose``) rewrites the asset they read, or removes their temporary files, until they end (either
+side is refused with exit status 3 naming the other, or waits with ``--wait``). Then ``anim/<take>/.bake.lock``
+(``flock``). A full bake or a stitch holds it exclusively; a ``--frames``
 task holds it shared plus its own chunk's lock, so farm tasks of one take run side by side while a second full
 bake (or a stitch during farm tasks) is refused with :class:`~pipeline.errors.BusyError` (exit status 3), or
 waits with ``wait=True``. Stale temporary files and chunk locks are removed under the exclusive lock.
@@ -51,9 +55,11 @@ from numpy.typing import NDArray
 from pipeline.asset import (
     AssetLayout,
     Provenance,
+    asset_lock,
     file_digest,
     layer_identity,
     layer_is_current,
+    lock_holders,
     open_asset,
     read_layer_stamp,
     remove_stale_temporaries,
@@ -68,6 +74,9 @@ DEFAULT_CHUNK = 25
 CHUNK_THREADS = 1
 """BLAS/OpenMP threads while a chunk is evaluated. A frame is many small matrix products, which threads only slow
 down (several times over on a loaded machine); parallelism is across chunks, one worker process each."""
+EVALUATE_BATCH = 4
+"""Frames per ``PosableBody.evaluate_many`` call in a chunk: ~10 MB of float64 points at level 5 (1 to 16 frames
+measured the same within the noise, 32 two to three times slower a frame)."""
 LOCK_NAME = ".bake.lock"
 TAKE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_-]*$")
 _TEMP_MARK = ".tmp-"
@@ -157,9 +166,7 @@ def _flock(path: Path, exclusive: bool, wait: bool, busy: str) -> Iterator[Any]:
         try:
             fcntl.flock(handle, mode | (0 if wait else fcntl.LOCK_NB))
         except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "another process"
-            raise BusyError(f"{busy} ({holder}); wait for it (--wait) or stop it") from None
+            raise BusyError(f"{busy} ({lock_holders(handle)}); wait for it (--wait) or stop it") from None
         if exclusive:
             handle.seek(0)
             handle.truncate()
@@ -260,37 +267,17 @@ class ChunkResult:
 
 
 class _Baker:
-    """A body and what every frame reuses: the surface's quads as sparse operators for the normals (the quads'
-    diagonals, and quad-to-vertex incidence)."""
+    """A body and what every frame reuses: the render surface's quads (for the normals) and the skeleton's
+    parents."""
 
     def __init__(self, task: ChunkTask) -> None:
-        import scipy.sparse as sp
-
         from pipeline.body import PosableBody
 
         self.body = PosableBody.load(task.asset, method=task.method, k=task.k, level=task.level)
-        faces = np.asarray(self.body.faces(task.level), dtype=np.int64)
-        n_faces, n_points = len(faces), self.body.sample_count(task.level)
-        rows = np.arange(n_faces)
-        ones = np.ones(n_faces)
-
-        def diagonal(a: int, b: int) -> Any:  # (F, N): row f picks x[f_b] - x[f_a]
-            return sp.csr_matrix((np.r_[ones, -ones], (np.r_[rows, rows], np.r_[faces[:, b], faces[:, a]])),
-                                 shape=(n_faces, n_points))
-
-        self.diagonals = (diagonal(0, 2), diagonal(1, 3))
-        self.incidence = sp.csr_matrix((np.ones(faces.size), (faces.ravel(), np.repeat(rows, faces.shape[1]))),
-                                       shape=(n_points, n_faces))
+        self.faces = np.ascontiguousarray(self.body.faces(task.level), dtype=np.int64)
+        if self.faces.ndim != 2 or self.faces.shape[1] != 4:
+            raise ValueError(f"the render surface's faces: expected quads, got shape {self.faces.shape}")
         self.parents = np.asarray(self.body.data.parents, dtype=np.int64)
-
-    def normals(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Area-weighted unit vertex normals of the quads (a quad's area vector: the cross product of its diagonals),
-        as :func:`pipeline.core.meshnormals.vertex_normals` gives them (to rounding), with operators built once."""
-        n = self.incidence @ np.cross(self.diagonals[0] @ points, self.diagonals[1] @ points)
-        length = np.sqrt(np.einsum("ij,ij->i", n, n))
-        length[length == 0] = np.inf  # a point no quad uses: a zero normal, never NaN
-        n /= length[:, None]
-        return n
 
 
 _BAKERS: dict[tuple[str, str, str, int, int], _Baker] = {}
@@ -314,11 +301,20 @@ def local_transforms(world: NDArray[np.float64], parents: NDArray[np.int64]) -> 
     return out
 
 
-def evaluate_chunk(task: ChunkTask) -> dict[str, NDArray[Any]]:
-    """The chunk's arrays: ``points``/``normals (F, N, 3)`` float32, ``rotations (F, J, 4)`` float32 ``(x, y, z,
-    w)`` and ``translations (F, J, 3)`` float32, joint-local. Each frame through ``evaluate_many`` on its own."""
+def evaluate_chunk(task: ChunkTask) -> dict[str, Any]:
+    """The chunk's arrays: ``points``/``normals`` (:class:`~pipeline.usd.clips.Vec3fFrames`, float32, the normals
+    None without ``task.normals``), ``extents (F, 2, 3)`` float32 (each frame's minimum and maximum point),
+    ``rotations (F, J, 4)`` float32 ``(x, y, z, w)`` and ``translations (F, J, 3)`` float32, joint-local.
+
+    The points are ``PosableBody.evaluate_many`` of the chunk's poses, :data:`EVALUATE_BATCH` frames a call (a
+    frame's points do not depend on the poses evaluated with it: each pose is evaluated on its own, batching only
+    shares the reading of the surface's operators), rounded to float32 straight into the Vt arrays the layer
+    stores; the normals are the area-weighted vertex normals of the float64 points
+    (:func:`pipeline.core.meshkernels.bake_frame`, the same pass)."""
     from pipeline.core.kinematics import Poses
+    from pipeline.core.meshkernels import bake_frame
     from pipeline.core.rotations import matrix_to_quat
+    from pipeline.usd.clips import Vec3fFrames
 
     baker = _baker(task)
     body = baker.body
@@ -326,18 +322,22 @@ def evaluate_chunk(task: ChunkTask) -> dict[str, NDArray[Any]]:
     if task.surface_points and n_points != task.surface_points:
         raise InputError(Path(task.asset) / "payload.usdc", f"the render surface has {task.surface_points} points "
                                                             f"but the body gives {n_points}: rerun 'posable compose'")
-    points = np.empty((task.frames, n_points, 3), dtype=np.float32)
-    normals = np.empty_like(points) if task.normals else None
-    for i in range(task.frames):
-        pose = Poses(task.base[i:i + 1], task.rotations[i:i + 1], task.angles[i:i + 1])
-        x = body.evaluate_many(pose, task.level)[0]
-        points[i] = x
-        if normals is not None:
-            normals[i] = baker.normals(np.asarray(x, dtype=np.float64))
+    points = Vec3fFrames(task.frames, n_points)
+    normals = Vec3fFrames(task.frames, n_points) if task.normals else None
+    no_normals = np.zeros((0, 3), dtype=np.float32)
+    extents = np.empty((task.frames, 2, 3), dtype=np.float32)
+    scratch = np.empty((n_points, 3), dtype=np.float64)
+    for a in range(0, task.frames, EVALUATE_BATCH):
+        b = min(task.frames, a + EVALUATE_BATCH)
+        x = body.evaluate_many(Poses(task.base[a:b], task.rotations[a:b], task.angles[a:b]), task.level)
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        for i in range(a, b):
+            bake_frame(x[i - a], baker.faces, points.views[i], no_normals if normals is None else normals.views[i],
+                       extents[i], scratch)
     poses = Poses(task.base, task.rotations, task.angles)
     local = local_transforms(body.frames(poses), baker.parents)
     q = matrix_to_quat(local[..., :3, :3])  # (w, x, y, z), w >= 0
-    return {"points": points, "normals": normals,
+    return {"points": points, "normals": normals, "extents": extents,
             "rotations": np.ascontiguousarray(q[..., [1, 2, 3, 0]], dtype=np.float32),
             "translations": np.ascontiguousarray(local[..., :3, 3], dtype=np.float32)}
 
@@ -355,12 +355,12 @@ def bake_chunk(task: ChunkTask) -> ChunkResult:
     started = time.perf_counter()
     with threadpool_limits(limits=CHUNK_THREADS):
         arrays = evaluate_chunk(task)
-    p = arrays["points"]
-    info = {"take": task.take, "first": task.first, "last": task.last, "points": int(p.shape[1]),
-            "extent": np.array([p[..., k].min() for k in range(3)] + [p[..., k].max() for k in range(3)],
-                               dtype=np.float64)}
-    layer = chunk_layer(range(task.first, task.last + 1), p, arrays["normals"], task.joint_paths,
-                        arrays["rotations"], arrays["translations"], task.frame_rate, info)
+    e = arrays["extents"]
+    info = {"take": task.take, "first": task.first, "last": task.last, "points": len(arrays["points"].views[0]),
+            "extent": np.concatenate([e[:, 0].min(axis=0), e[:, 1].max(axis=0)]).astype(np.float64)}
+    layer = chunk_layer(range(task.first, task.last + 1), arrays["points"], arrays["normals"], task.joint_paths,
+                        arrays["rotations"], arrays["translations"], task.frame_rate, info, extents=e)
+    del arrays  # the layer holds the Vt arrays now: nothing may write their storage
     save_stage_atomically(layer, path, task.provenance)
     return ChunkResult(task.first, task.last, str(path), "baked", path.stat().st_size,
                        time.perf_counter() - started, os.getpid())
@@ -431,6 +431,15 @@ def asset_settings(layout: AssetLayout) -> dict[str, Any]:
             "points": int(indices.max()) + 1}
 
 
+def asset_inputs(layout: AssetLayout) -> dict[str, str]:
+    """The identities of the asset layers a chunk is baked from, as its provenance records them (``inputs``)."""
+    return {"rig/skeleton.usda": layer_identity(layout.skeleton_layer),
+            "template/cage.usda": layer_identity(layout.cage_layer),
+            "examples.usda": layer_identity(layout.examples_layer),
+            "asset.usda": layer_identity(layout.asset_layer),
+            "payload.usdc": layer_identity(layout.root / "payload.usdc")}
+
+
 def _motion_frames(path: Path, take: str) -> Any:
     """A take's frame numbers and rate (and kind) without its poses, read as :func:`load_motion` reads them."""
     from types import SimpleNamespace
@@ -483,12 +492,7 @@ def make_plan(asset: str | os.PathLike[str], motion_path: str | os.PathLike[str]
         raise InputError(motion_path, "the take's frames must be numbered consecutively")
     take_first, take_last = int(frames[0]), int(frames[-1])
 
-    inputs = {"rig/skeleton.usda": layer_identity(layout.skeleton_layer),
-              "template/cage.usda": layer_identity(layout.cage_layer),
-              "examples.usda": layer_identity(layout.examples_layer),
-              "asset.usda": layer_identity(layout.asset_layer),
-              "payload.usdc": layer_identity(layout.root / "payload.usdc"),
-              "motion": file_digest(motion_path)}
+    inputs = asset_inputs(layout) | {"motion": file_digest(motion_path)}
     if is_bvh:
         inputs["retarget"] = file_digest(retarget)
     config = {"take": take, "motion_kind": motion.kind, "frame_rate": float(motion.frame_rate),
@@ -636,19 +640,24 @@ def bake(asset: str | os.PathLike[str], motion: str | os.PathLike[str], options:
          executor: Executor | None = None) -> BakeReport:
     """Plan, bake and stitch a take (module docstring); ``executor``: where chunks run (this process when None)."""
     started = time.perf_counter()
-    plan = make_plan(asset, motion, options)
-    executor = executor or make_executor(1)
-    report = BakeReport(plan.take, plan.folder, scheduler=type(executor).__name__)
-    farm_task = options.frames is not None and not options.stitch_only
-    if farm_task:
-        with take_lock(plan.folder, plan.take, exclusive=False, wait=options.wait), contextlib.ExitStack() as stack:
-            for t in plan.tasks:
-                stack.enter_context(chunk_lock(plan.folder, plan.take, t.first, t.last, wait=options.wait))
-            report.chunks = run_tasks(plan, executor)
-    else:
-        with take_lock(plan.folder, plan.take, exclusive=True, wait=options.wait):
-            report.chunks = run_tasks(plan, executor)
-            remove_stale_temporaries(plan.folder)  # what a worker lost mid-chunk left behind
-            report.stitched = stitch_take(plan)
+    layout, _ = open_asset(asset)
+    # Shared: bakes of other takes (and farm tasks) run beside this one, but no stage rewrites the composed asset
+    # while it is read here and in the workers, nor cleans up this bake's temporary files (asset_lock).
+    with asset_lock(layout, wait=options.wait, shared=True):
+        plan = make_plan(layout.root, motion, options)
+        executor = executor or make_executor(1)
+        report = BakeReport(plan.take, plan.folder, scheduler=type(executor).__name__)
+        farm_task = options.frames is not None and not options.stitch_only
+        if farm_task:
+            with take_lock(plan.folder, plan.take, exclusive=False, wait=options.wait), \
+                    contextlib.ExitStack() as stack:
+                for t in plan.tasks:
+                    stack.enter_context(chunk_lock(plan.folder, plan.take, t.first, t.last, wait=options.wait))
+                report.chunks = run_tasks(plan, executor)
+        else:
+            with take_lock(plan.folder, plan.take, exclusive=True, wait=options.wait):
+                report.chunks = run_tasks(plan, executor)
+                remove_stale_temporaries(plan.folder)  # what a worker lost mid-chunk left behind
+                report.stitched = stitch_take(plan)
     report.seconds = time.perf_counter() - started
     return report

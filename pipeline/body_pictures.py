@@ -180,15 +180,15 @@ def interpolation_picture(body: PosableBody, size: tuple[int, int] = (420, 420),
 def error_picture(body: PosableBody, truth_dir: Path, pose_name: str | None = None, size: tuple[int, int] = (560, 480)
                   ) -> NDArray[np.uint8]:
     """A held-out pose solved from its markers: static and knn coloured by distance to the true surface."""
-    from pipeline.evaluate.interpolation import _TrueSurface
+    from pipeline.evaluate.interpolation import TrueSurface
     from pipeline.evaluate.truth import heldout_truth, subject_truth, truth_index
 
     index = truth_index(truth_dir)
     names = sorted(index["heldout"])
     name = pose_name or names[min(3, len(names) - 1)]
     truth = heldout_truth(truth_dir, name)
-    surface = _TrueSurface(np.asarray(truth["surface"], dtype=np.float64),
-                           np.asarray(subject_truth(truth_dir)["triangles"], dtype=np.int64))
+    surface = TrueSurface(np.asarray(truth["surface"], dtype=np.float64),
+                          np.asarray(subject_truth(truth_dir)["triangles"], dtype=np.int64))
     pose = body.solve_poses(truth["markers"][None], list(index["marker_labels"])).poses
     tri = body.triangles(body.level)
     panels, labels, points = [], [], []

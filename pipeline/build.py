@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.asset import AssetLayout, asset_lock, init_asset
+from pipeline.asset import AssetLayout, asset_lock, checked_layout, init_asset
 from pipeline.executor import Executor, make_executor
 from pipeline.session import Session, load_session
 
@@ -59,8 +59,11 @@ def build(session_dir: Path, asset_dir: Path, workers: int | str | None = 1, wai
     stages not named use their defaults.
     """
     session = load_session(session_dir)
-    layout = init_asset(asset_dir, session.root)
-    context = StageContext(layout, session, make_executor(workers))
+    layout = checked_layout(asset_dir, session.root)
+    holder = "posable build" if tuple(stages) == STAGE_MODULES else f"posable {' '.join(stages)}"
     configs = configs or {}
-    with asset_lock(layout, wait=wait):
+    # The lock first: posable.json is written under it too, and a holder's clean-up of stale temporary
+    # files must never meet another run's live one.
+    with asset_lock(layout, wait=wait, holder=holder):
+        context = StageContext(init_asset(layout.root, session.root), session, make_executor(workers))
         return [run_stage(name, context, configs.get(name)) for name in stages]

@@ -84,10 +84,13 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def _executor(args: argparse.Namespace):
-    """The executor of ``--workers`` and ``--scheduler`` (a Dask cluster is started only when work needs it)."""
+    """The executor of ``--workers`` and ``--scheduler`` (a Dask cluster is started only when work needs it; a
+    local one keeps its scratch space inside the asset folder, and removes it when done)."""
     from pipeline.executor import make_executor
 
-    return make_executor(getattr(args, "workers", None), getattr(args, "scheduler", None))
+    asset = getattr(args, "asset", None)
+    return make_executor(getattr(args, "workers", None), getattr(args, "scheduler", None),
+                         scratch=Path(asset).resolve() if asset else None)
 
 
 def cmd_build(args: argparse.Namespace) -> int:

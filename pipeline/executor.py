@@ -21,6 +21,8 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 import re
+import shutil
+import tempfile
 import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -129,12 +131,15 @@ class DaskExecutor:
 
     ``address``: an existing scheduler (``tcp://host:port``); None starts a ``LocalCluster`` of ``workers``
     processes (one thread each) on 127.0.0.1 without a dashboard when first needed. ``retries``: extra tries of
-    an item whose function raised (a worker that died is retried by the scheduler regardless). Use it as a
-    context manager, or call :meth:`close`, to stop a local cluster.
+    an item whose function raised (a worker that died is retried by the scheduler regardless). ``scratch``: the
+    folder (the asset's) in which a local cluster's workers keep their scratch space, in a private
+    ``.dask.tmp-<pid>-<id>`` folder removed when the executor closes (or, after a crash, by the next run that
+    holds the asset's lock); None: Dask's default, ``dask-scratch-space`` in the temporary directory, which Dask
+    leaves behind. Use it as a context manager, or call :meth:`close`, to stop a local cluster.
     """
 
     def __init__(self, address: str | None = None, workers: int | None = None, retries: int = 1,
-                 connect_timeout: float = 10.0) -> None:
+                 connect_timeout: float = 10.0, scratch: str | os.PathLike[str] | None = None) -> None:
         if address is not None and not _ADDRESS.match(address):
             raise InputError("--scheduler", f"expected 'none', 'local' or a scheduler address like "
                                             f"tcp://127.0.0.1:8786, got {address!r}")
@@ -144,8 +149,10 @@ class DaskExecutor:
         self._workers = workers
         self.retries = int(retries)
         self.connect_timeout = float(connect_timeout)
+        self.scratch = scratch
         self.cluster: Any = None
         self.client: Any = None
+        self._scratch: str | None = None
 
     @property
     def workers(self) -> int:
@@ -167,15 +174,22 @@ class DaskExecutor:
         if self.address is None:
             import dask
 
+            if self.scratch is not None:
+                os.makedirs(self.scratch, exist_ok=True)
+                self._scratch = tempfile.mkdtemp(prefix=f".dask.tmp-{os.getpid()}-", dir=self.scratch)
             # Loopback only, no dashboard; the scheduler's small HTTP server (health, metrics) on a free port.
             # Workers keep glibc's adaptive malloc: the nanny's default MALLOC_TRIM_THRESHOLD_ (65536) also fixes
             # the mmap threshold, so every large numpy temporary becomes fresh pages (bakes ran twice as slow).
-            with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+            settings: dict[str, Any] = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+            if self._scratch is not None:  # the scheduler's and nannies' scratch space too, not only the workers'
+                settings["temporary-directory"] = self._scratch
+            with dask.config.set(settings):
                 self.cluster = LocalCluster(n_workers=self._workers or max(1, os.cpu_count() or 1),
                                             threads_per_worker=1, processes=True, host="127.0.0.1",
                                             dashboard_address=None, worker_dashboard_address=None,
                                             silence_logs=logging.ERROR if quiet else logging.INFO,
-                                            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+                                            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                                            local_directory=self._scratch)
             self.client = Client(self.cluster, set_as_default=False)
         else:
             try:
@@ -186,12 +200,16 @@ class DaskExecutor:
 
     def close(self) -> None:
         """Disconnect; stop the local cluster if this executor started it."""
-        client, cluster = self.client, self.cluster
-        self.client = self.cluster = None
-        if client is not None:
-            client.close()
-        if cluster is not None:
-            cluster.close()
+        client, cluster, scratch = self.client, self.cluster, self._scratch
+        self.client = self.cluster = self._scratch = None
+        try:
+            if client is not None:
+                client.close()
+            if cluster is not None:
+                cluster.close()
+        finally:
+            if scratch is not None:
+                shutil.rmtree(scratch, ignore_errors=True)
 
     def __enter__(self) -> DaskExecutor:
         return self
@@ -224,19 +242,21 @@ class DaskExecutor:
         return [results[i] for i in range(len(items))]
 
 
-def make_executor(workers: int | str | Executor | None, scheduler: str | None = None) -> Executor:
+def make_executor(workers: int | str | Executor | None, scheduler: str | None = None,
+                  scratch: str | os.PathLike[str] | None = None) -> Executor:
     """The executor for ``--workers`` and ``--scheduler``.
 
     ``scheduler`` None/``"none"``: ``workers`` None/``1``/``"none"`` -> serial; ``N`` -> N local processes;
     ``"auto"`` -> one per core. ``"local"``: a :class:`DaskExecutor` with a ``LocalCluster`` of ``workers``
     processes (one per core for None/``"auto"``). Anything else is a scheduler address (``tcp://host:port``).
-    An executor passed as ``workers`` is returned as it is.
+    An executor passed as ``workers`` is returned as it is. ``scratch``: where a local cluster keeps its
+    workers' scratch space (:class:`DaskExecutor`; posable's commands pass the asset folder).
     """
     if hasattr(workers, "map"):
         return workers  # type: ignore[return-value]
     if scheduler not in (None, "", "none"):
         n = None if workers in (None, "auto") else _count(workers)
-        return DaskExecutor(None if scheduler == "local" else str(scheduler), n)
+        return DaskExecutor(None if scheduler == "local" else str(scheduler), n, scratch=scratch)
     if workers in (None, 1, "1", "none"):
         return SerialExecutor()
     if workers == "auto":

@@ -126,6 +126,25 @@ def test_frame_ranges_and_cover() -> None:
     assert missing == [(15, 21), (31, 40)] and format_ranges(missing) == "15-21, 31-40"
 
 
+def test_chunk_layer_stores_vt_frames_written_in_place_as_it_stores_numpy_arrays(tmp_path) -> None:
+    from pipeline.usd.clips import Vec3fFrames, chunk_layer
+
+    rng = np.random.default_rng(7)
+    points, normals = rng.normal(size=(2, 3, 5, 3)).astype(np.float32)
+    rotations = rng.normal(size=(3, 2, 4)).astype(np.float32)
+    translations = rng.normal(size=(3, 2, 3)).astype(np.float32)
+    frames = Vec3fFrames(3, 5), Vec3fFrames(3, 5)
+    for vt, values in zip(frames, (points, normals), strict=True):
+        for view, frame in zip(vt.views, values, strict=True):
+            view[:] = frame  # written in place: the Vt array holds it, no copy
+        assert all(np.array_equal(np.asarray(a), f) for a, f in zip(vt.arrays, values, strict=True))
+    extents = np.stack([points.min(axis=1), points.max(axis=1)], axis=1)
+    args = (("/Body/Rig/Skeleton/a", "/Body/Rig/Skeleton/a/b"), rotations, translations, 30.0, {"take": "t"})
+    chunk_layer(range(4, 7), points, normals, *args).Export(str(tmp_path / "numpy.usdc"))
+    chunk_layer(range(4, 7), *frames, *args, extents=extents).Export(str(tmp_path / "vt.usdc"))
+    assert (tmp_path / "numpy.usdc").read_bytes() == (tmp_path / "vt.usdc").read_bytes()
+
+
 # --------------------------------------------------------------------------------------------
 # what the stitched clips play
 
@@ -456,7 +475,7 @@ def test_per_scan_stages_run_on_dask(asset, session, dask_executor, tmp_path) ->
 
 @pytest.mark.parametrize("kind", ["bvh", "trc"])
 def test_baked_surfaces_are_near_the_true_surfaces(asset, session, body, kind) -> None:
-    from pipeline.evaluate.interpolation import _TrueSurface
+    from pipeline.evaluate.interpolation import TrueSurface
     from pipeline.evaluate.truth import subject_truth
     from pipeline.formats.arrays import read_npz
 
@@ -468,7 +487,7 @@ def test_baked_surfaces_are_near_the_true_surfaces(asset, session, body, kind) -
     rest = body.evaluate(body.rest_pose())  # what a bake that lost the motion would show
     means, still = {}, {}
     for frame, surface in zip(truth["surface_frames"], truth["surfaces"], strict=True):
-        true = _TrueSurface(np.asarray(surface, dtype=np.float64), triangles)
+        true = TrueSurface(np.asarray(surface, dtype=np.float64), triangles)
         means[int(frame)] = float(true.distance(_points(stage, float(frame))).mean() * 1000.0)
         still[int(frame)] = float(true.distance(rest).mean() * 1000.0)
     print(f"{kind}: mean distance to the true surface (mm) at frames {means}; the rest pose's: {still}")

@@ -1,24 +1,57 @@
-"""Two builds of one session give the same bytes, apart from the solve's measured wall time."""
+"""Two complete builds of one session, compose included, give the same bytes (docs/reliability.md, "Determinism").
+
+Every layer and texture is compared byte for byte, ``posable.json`` included, apart from the provenance fields that
+``tests/assetfiles.py`` names and skips (``PROVENANCE_FIELDS``: the solve's measured wall time). The second build
+differs in everything that must not matter: it runs through the command line in another process, with another hash
+seed, time zone and locale, from another working directory with relative paths, and with two worker processes
+instead of none.
+"""
 
 from __future__ import annotations
 
-import re
+import os
+import subprocess
+import sys
+from pathlib import Path
 
-from pipeline.build import build
-from pipeline.synth.session import synthesize
+import pytest
+from assetfiles import PROVENANCE_FIELDS, asset_files, differences
 
-TIMING = re.compile(rb"double seconds = [0-9.e+-]+")
-"""The only field allowed to differ: the solve report's wall time (rig/skeleton.usda)."""
+SCANS = ("arm_05", "shoulder_03", "torso_04")
 
 
-def test_two_builds_are_byte_identical(tmp_path):
-    session = tmp_path / "session"
-    synthesize(session, "quick", seed=2, only=("arm_05", "shoulder_03", "torso_04"))
-    for asset in ("a", "b"):
-        build(session, tmp_path / asset)
-    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*")
-                   if p.is_file() and p.name not in ("posable.json", ".posable.lock"))
-    assert any(f.suffix == ".usda" for f in files) and any(f.suffix == ".usdc" for f in files)
-    for rel in files:
-        a, b = (tmp_path / "a" / rel).read_bytes(), (tmp_path / "b" / rel).read_bytes()
-        assert TIMING.sub(b"", a) == TIMING.sub(b"", b), rel
+@pytest.fixture(scope="module")
+def builds(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    from pipeline.build import build
+    from pipeline.synth.session import synthesize
+
+    root = tmp_path_factory.mktemp("determinism")
+    session = root / "session"
+    synthesize(session, "quick", seed=2, only=SCANS)
+    build(session, root / "a")  # in this process, serially
+    elsewhere = root / "elsewhere"
+    elsewhere.mkdir()
+    env = dict(os.environ, PYTHONHASHSEED="4242", TZ="Pacific/Chatham", LC_ALL="C.UTF-8", LANG="C.UTF-8")
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", "../session", "../b", "--workers", "2"],
+                          cwd=elsewhere, env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    return root / "a", root / "b"
+
+
+def test_two_builds_are_byte_identical(builds) -> None:
+    a, b = (asset_files(p) for p in builds)
+    assert any(rel.endswith(".usda") for rel in a) and any(rel.endswith(".usdc") for rel in a)
+    assert {rel.rsplit("/", 1)[0] for rel in a if rel.endswith(".exr")} == {"displacement", "poses"}
+    assert "asset.usda" in a and set(PROVENANCE_FIELDS) <= set(a)
+    assert differences(a, b) == []
+
+
+def test_a_usdz_package_does_not_depend_on_file_times(builds, tmp_path) -> None:
+    from pipeline.stages.compose import package_usdz
+
+    asset = builds[0]
+    package_usdz(asset / "asset.usda", tmp_path / "first.usdz")
+    for path in asset.rglob("*"):  # USD's zip writer dates each entry by its file's modification time
+        os.utime(path, (1.0e9, 1.0e9))
+    package_usdz(asset / "asset.usda", tmp_path / "second.usdz")
+    assert (tmp_path / "first.usdz").read_bytes() == (tmp_path / "second.usdz").read_bytes()

@@ -22,7 +22,7 @@ from rich.table import Table
 from pipeline.asset import AssetLayout
 from pipeline.session import Session
 
-SECTION_MODULES = ("markers", "solve", "displacement", "interpolation")
+SECTION_MODULES = ("markers", "solve", "displacement", "interpolation", "bake")
 """In the order of the stages they measure."""
 
 

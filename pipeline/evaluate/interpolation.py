@@ -34,7 +34,7 @@ REGIONS = ("arm", "shoulder", "torso", "creases")
 LOO_METHODS = ("nearest", "knn", "rbf")
 
 
-class _TrueSurface(MeshProximity):
+class TrueSurface(MeshProximity):
     """A true mesh with its k-d tree built once, for many distance queries."""
 
     def distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:  # type: ignore[override]
@@ -52,7 +52,7 @@ FIT_JOINTS = ("base", "waist", "abdomen", "l_clavicle", "l_shoulder", "l_elbow",
 """The joints :func:`fit_pose_to_surface` moves (the right side stays where the pose has it)."""
 
 
-def fit_pose_to_surface(body: Any, pose: Any, surface: _TrueSurface, method: str = "knn", level: int = 3,
+def fit_pose_to_surface(body: Any, pose: Any, surface: TrueSurface, method: str = "knn", level: int = 3,
                         rounds: int = 4, max_distance: float = 0.03) -> Any:
     """The pose of the skeleton that brings ``body``'s surface closest to a true surface: an oracle of pose
     estimation, to tell the interpolation's error from the pose's. Point-to-plane ICP from ``pose``: each round
@@ -99,7 +99,8 @@ def fit_pose_to_surface(body: Any, pose: Any, surface: _TrueSurface, method: str
     return posed(x)
 
 
-def _stats(distances: NDArray[np.float64]) -> dict[str, float]:
+def distance_stats(distances: NDArray[np.float64]) -> dict[str, float]:
+    """``mean_mm``, ``p95_mm``, ``max_mm`` of distances in metres (NaN when there are none)."""
     mm = np.asarray(distances) * 1000.0
     if mm.size == 0:
         return {"mean_mm": float("nan"), "p95_mm": float("nan"), "max_mm": float("nan")}
@@ -142,7 +143,7 @@ def needs(layout: AssetLayout, session: Session) -> Path:
     return layout.examples_layer
 
 
-def _measure(body: Any, poses: Any, surfaces: list[_TrueSurface], methods: tuple[str, ...], level: int,
+def _measure(body: Any, poses: Any, surfaces: list[TrueSurface], methods: tuple[str, ...], level: int,
              exclude: list[str | None] | None = None) -> dict[str, list[NDArray[np.float64]]]:
     """Per method, per pose, the distances ``(N,)`` from the body's samples to that pose's true surface."""
     out: dict[str, list[NDArray[np.float64]]] = {m: [] for m in methods}
@@ -156,8 +157,8 @@ def _measure(body: Any, poses: Any, surfaces: list[_TrueSurface], methods: tuple
 
 def _table(distances: dict[str, list[NDArray[np.float64]]], regions: dict[str, NDArray[np.bool_]]
            ) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, dict[str, float]]]]:
-    totals = {m: _stats(np.concatenate(d)) for m, d in distances.items()}
-    by_region = {r: {m: _stats(np.concatenate([x[mask] for x in d])) for m, d in distances.items()}
+    totals = {m: distance_stats(np.concatenate(d)) for m, d in distances.items()}
+    by_region = {r: {m: distance_stats(np.concatenate([x[mask] for x in d])) for m, d in distances.items()}
                  for r, mask in regions.items()}
     return totals, by_region
 
@@ -190,20 +191,20 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path, level: int =
     names = sorted(index["heldout"])
     truths = [heldout_truth(truth_dir, n) for n in names]
     fit = body.solve_poses(np.array([t["markers"] for t in truths]), labels)
-    surfaces = [_TrueSurface(np.asarray(t["surface"], dtype=np.float64), triangles) for t in truths]
+    surfaces = [TrueSurface(np.asarray(t["surface"], dtype=np.float64), triangles) for t in truths]
     held = _measure(body, fit.poses, surfaces, METHODS, level)
     totals, by_region = _table(held, regions)
     per_pose = {n: {m: float(held[m][i].mean() * 1000.0) for m in METHODS} for i, n in enumerate(names)}
     true = skeleton_poses([index["heldout"][n]["pose"] for n in names], body.joint_names, list(body.data.parents),
                           body.kinematics, body.rest_pose().base_translation[0])
     at_true = _measure(body, true, surfaces, METHODS, level)
-    extra: dict[str, Any] = {"true_pose": {m: _stats(np.concatenate(d)) for m, d in at_true.items()}}
+    extra: dict[str, Any] = {"true_pose": {m: distance_stats(np.concatenate(d)) for m, d in at_true.items()}}
     if oracle:
         fitted: dict[str, list[NDArray[np.float64]]] = {}
         for m in ("template", "static", "knn"):
             fitted[m] = [s.distance(body.evaluate(fit_pose_to_surface(body, fit.poses.scan(i), s, m), level,
                                                   method=m)) for i, s in enumerate(surfaces)]
-        extra["oracle_pose"] = {m: _stats(np.concatenate(d)) for m, d in fitted.items()}
+        extra["oracle_pose"] = {m: distance_stats(np.concatenate(d)) for m, d in fitted.items()}
         extra["oracle_per_pose"] = {n: {m: float(fitted[m][i].mean() * 1000.0) for m in fitted}
                                     for i, n in enumerate(names)}
 
@@ -214,13 +215,13 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path, level: int =
 
     poses = Poses(*(np.concatenate([getattr(body.example_pose(s), a) for s in scans])
                     for a in ("base_translation", "rotations", "angles")))
-    scan_surfaces = [_TrueSurface(np.asarray(t["surface"], dtype=np.float64), triangles) for t in scan_truths]
+    scan_surfaces = [TrueSurface(np.asarray(t["surface"], dtype=np.float64), triangles) for t in scan_truths]
     loo = _measure(body, poses, scan_surfaces, ("template", "static", *LOO_METHODS), level, exclude=list(scans))
     own = _measure(body, poses, scan_surfaces, ("knn",), level)
     ik = body.solve_poses(np.array([t["markers"] for t in scan_truths]), labels)
     at_ik = _measure(body, ik.poses, scan_surfaces, ("knn",), level)
     datasets = {s: next(e.dataset for e in body.data.examples if e.scan == s) for s in scans}
-    by_dataset = {ds: {m: _stats(np.concatenate([d[i] for i, s in enumerate(scans) if datasets[s] == ds]))
+    by_dataset = {ds: {m: distance_stats(np.concatenate([d[i] for i, s in enumerate(scans) if datasets[s] == ds]))
                        for m, d in loo.items()} for ds in sorted(set(datasets.values()))}
     return {
         "methods": totals,
@@ -228,8 +229,9 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path, level: int =
         "per_pose": per_pose,
         "poses": len(names),
         "ik_rms_mm": float(np.sqrt(np.mean(fit.residual**2)) * 1000.0),
-        "loo": {"methods": {m: _stats(np.concatenate(d)) for m, d in loo.items()}, "by_dataset": by_dataset,
-                "self": _stats(np.concatenate(own["knn"])), "ik_pose": _stats(np.concatenate(at_ik["knn"])),
+        "loo": {"methods": {m: distance_stats(np.concatenate(d)) for m, d in loo.items()}, "by_dataset": by_dataset,
+                "self": distance_stats(np.concatenate(own["knn"])),
+                "ik_pose": distance_stats(np.concatenate(at_ik["knn"])),
                 "per_scan": {s: {m: float(loo[m][i].mean() * 1000.0) for m in loo} for i, s in enumerate(scans)},
                 "scans": len(scans)},
         **extra,

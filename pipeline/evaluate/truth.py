@@ -42,3 +42,18 @@ def subject_truth(truth_dir: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise InputError(path, "no subject truth")
     return read_npz(path)
+
+
+def motion_takes(truth_dir: Path) -> list[str]:
+    """The virtual session's motion takes with a truth (``truth/motion/<take>.npz``), sorted."""
+    folder = Path(truth_dir) / "motion"
+    return sorted(p.stem for p in folder.glob("*.npz")) if folder.is_dir() else []
+
+
+def motion_truth(truth_dir: Path, take: str) -> dict[str, np.ndarray]:
+    """``truth/motion/<take>.npz``: per frame the true pose, markers and joint centres; ``surface_frames`` (S,)
+    and their true ``surfaces`` (S, V, 3) (docs/file-formats.md)."""
+    path = Path(truth_dir) / "motion" / f"{take}.npz"
+    if not path.is_file():
+        raise InputError(path, f"no truth for motion take '{take}'")
+    return read_npz(path)

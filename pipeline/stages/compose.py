@@ -17,12 +17,14 @@ Edits (paper Fig. 8): with ``edits``/``girth`` and ``edit_name``, the stage writ
 ``template/cage.usda`` (the edited cage), then poses, payload and interface, so the edited body is an asset
 of its own that the unedited one never sees.
 
-Each pose layer is stamped with the stage's provenance and the pose, so a rerun after a crash re-bakes only
-the poses that are missing or stale.
+Each pose layer is stamped with the stage's provenance, the pose and the digests of its atlas and texture, so a
+rerun after a crash re-bakes only the poses that are missing or stale, and a pose whose files a stopped run with
+other inputs rewrote is never taken for current (docs/reliability.md).
 """
 
 from __future__ import annotations
 
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -159,15 +161,12 @@ def _bake_pose(folder: Path, body: Any, joint_paths: tuple[str, ...], item: Pose
     from pipeline.formats.exr import AtlasMeta, make_mipmapped, write_atlas
     from pipeline.usd.composed import pose_layer
 
-    layer_path = folder / "poses" / f"{item.name}.usdc"
-    atlas_path = folder / "poses" / f"{item.name}.exr"
-    texture_path = folder / "poses" / f"{item.name}.tex.exr"
-    pose_prov = Provenance(f"{NAME}:pose", {"pose": item.name, "stage": prov.digest()}, {})
-    if layer_is_current(layer_path, pose_prov) and atlas_path.is_file() and texture_path.is_file():
-        from pxr import Usd, UsdGeom
+    layer_path, atlas_path, texture_path = _pose_files(folder, item.name)
+    if _pose_is_current(folder, item.name, prov):
+        from pxr import Sdf
 
-        extent = UsdGeom.Mesh(Usd.Stage.Open(str(layer_path)).GetPrimAtPath("/Pose/Surface")).GetExtentAttr().Get()
-        return np.array(extent, dtype=np.float64)
+        layer = Sdf.Layer.OpenAsAnonymous(str(layer_path))  # held: a spec does not keep its layer alive
+        return np.array(layer.GetAttributeAtPath("/Pose/Surface.extent").default, dtype=np.float64)
     d = body.displacement(item.pose)[0]
     points = body.evaluate(item.pose)
     normals = vertex_normals(points, faces)
@@ -177,8 +176,62 @@ def _bake_pose(folder: Path, body: Any, joint_paths: tuple[str, ...], item: Pose
                                                                                  gutter))
     make_mipmapped(atlas_path, texture_path)
     local = _local_transforms(body.frames(item.pose)[0], body.data.parents)
-    save_stage_atomically(pose_layer(joint_paths, local, points, normals, pose_json), layer_path, pose_prov)
+    save_stage_atomically(pose_layer(joint_paths, local, points, normals, pose_json), layer_path,
+                          _pose_provenance(folder, item.name, prov))
     return np.array([points.min(axis=0), points.max(axis=0)])
+
+
+def _pose_files(folder: Path, name: str) -> tuple[Path, Path, Path]:
+    """A variant's pose layer, displacement atlas and renderer texture (the layer is written last)."""
+    return folder / "poses" / f"{name}.usdc", folder / "poses" / f"{name}.exr", folder / "poses" / f"{name}.tex.exr"
+
+
+def _pose_provenance(folder: Path, name: str, prov: Provenance) -> Provenance:
+    """A pose layer's stamp: the stage's, the pose, and the digests of the atlas and texture beside it.
+
+    With the digests, a pose layer is current only next to the very files it was written with: a run that
+    re-baked the atlas and was killed before the layer leaves a layer that is no longer current, even when a
+    later run has the first run's inputs again.
+    """
+    _, atlas, texture = _pose_files(folder, name)
+    return Provenance(f"{NAME}:pose", {"pose": name, "stage": prov.digest()},
+                      {"atlas": file_digest(atlas), "texture": file_digest(texture)})
+
+
+def _pose_is_current(folder: Path, name: str, prov: Provenance) -> bool:
+    layer, atlas, texture = _pose_files(folder, name)
+    return (layer.is_file() and atlas.is_file() and texture.is_file()
+            and layer_is_current(layer, _pose_provenance(folder, name, prov)))
+
+
+def usdz_path(layout: AssetLayout, folder: Path) -> Path:
+    """Where ``ComposeConfig.usdz`` packages the asset written into ``folder``."""
+    return folder.with_suffix(".usdz") if folder != layout.root else layout.root / "asset.usdz"
+
+
+def composed_is_current(layout: AssetLayout, folder: Path, prov: Provenance, usdz: Path | None = None) -> bool:
+    """True when everything the stage writes into ``folder`` carries ``prov``: the interface, the payload, the
+    edited rig and cage of an edited body, and every variant the interface names (its pose layer, atlas and
+    texture); and the ``usdz`` package exists when one is asked for (a run removes it before it writes the
+    interface). ``asset.usda`` alone is not enough: a run with other inputs that was killed after re-baking a
+    pose or the payload leaves the older interface in place, current for the first inputs."""
+    if usdz is not None and not usdz.is_file():
+        return False
+    from pxr import Sdf
+
+    from pipeline.usd.composed import ROOT, VARIANT_SET
+
+    interface = folder / "asset.usda"
+    layers = [interface, folder / "payload.usdc"]
+    if folder != layout.root:
+        edited = AssetLayout(folder)
+        layers += [edited.skeleton_layer, edited.cage_layer]
+    if not all(layer_is_current(p, prov) for p in layers):
+        return False
+    layer = Sdf.Layer.OpenAsAnonymous(str(interface))  # held: a spec does not keep its layer alive
+    body = layer.GetPrimAtPath(ROOT)
+    names = list(body.variantSets[VARIANT_SET].variants.keys()) if body and VARIANT_SET in body.variantSets else []
+    return bool(names) and all(_pose_is_current(folder, name, prov) for name in names)
 
 
 def _coverages(layout: AssetLayout, examples: list[str], level: int, n_samples: int, grids: np.ndarray
@@ -209,7 +262,7 @@ def run(context: StageContext, config: ComposeConfig | None = None) -> StageRepo
     folder = output_folder(layout, config)
     prov = _provenance(context, config)
     interface = folder / "asset.usda"
-    if layer_is_current(interface, prov):
+    if composed_is_current(layout, folder, prov, usdz_path(layout, folder) if config.usdz else None):
         return StageReport(NAME, "skipped", f"{interface.relative_to(layout.root)} up to date")
 
     started = time.perf_counter()
@@ -237,10 +290,13 @@ def run(context: StageContext, config: ComposeConfig | None = None) -> StageRepo
     variants = [PoseVariant(n, f"./poses/{n}.usdc", f"./poses/{n}.tex.exr") for n in names]
     report = {"poses": len(items), "method": config.method, "k": config.k, "level": int(body.level)}
     save_stage_atomically(payload_layer(faces, variants, report), folder / "payload.usdc", prov)
+    usdz = usdz_path(layout, folder) if config.usdz else None
+    if usdz is not None:  # a package is current only when made after the interface it holds (composed_is_current)
+        usdz.unlink(missing_ok=True)
     save_stage_atomically(interface_layer(context.session.name, names, config.selection, np.array([lo, hi]),
                                           __version__), interface, prov)
-    if config.usdz:
-        package_usdz(interface, folder.with_suffix(".usdz") if folder != layout.root else layout.root / "asset.usdz")
+    if usdz is not None:
+        package_usdz(interface, usdz)
     report["seconds"] = round(time.perf_counter() - started, 2)  # in the report only: layers stay deterministic
     return StageReport(NAME, "ran", f"{len(items)} pose variants baked by {config.method} (k = {config.k}) at level "
                                     f"{body.level} into {interface.relative_to(layout.root)}", details=report)
@@ -256,4 +312,40 @@ def package_usdz(interface: Path, target: Path) -> None:
         usdz = Path(str(tmp)).with_suffix(".usdz")
         if not UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(str(interface)), str(usdz)):
             raise OSError(f"{target}: UsdUtils could not package {interface}")
+        fix_zip_dates(usdz)
         usdz.replace(tmp)
+
+
+_ZIP_DATE = struct.pack("<HH", 0, (1 << 5) | 1)
+"""A zip entry's DOS modification time and date: 00:00:00, 1980-01-01 (as ``pipeline.formats.arrays`` writes)."""
+
+
+def fix_zip_dates(path: Path) -> None:
+    """Give every entry of the zip file ``path`` the fixed date :data:`_ZIP_DATE`, in place.
+
+    USD's zip writer stamps each entry with its file's modification time, so two packages of the same bytes
+    differed. Only the date fields change: sizes, offsets and usdz's 64-byte data alignment stay as written.
+    """
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        offsets = [info.header_offset for info in archive.infolist()]
+    data = bytearray(path.read_bytes())
+    for offset in offsets:  # local file headers: time and date at bytes 10-13
+        if data[offset:offset + 4] != b"PK\x03\x04":
+            raise OSError(f"{path}: no local zip header at {offset}")
+        data[offset + 10:offset + 14] = _ZIP_DATE
+    end = data.rfind(b"PK\x05\x06")
+    if end < 0:
+        raise OSError(f"{path}: no end of the zip's central directory")
+    (entries,) = struct.unpack_from("<H", data, end + 10)
+    (cursor,) = struct.unpack_from("<I", data, end + 16)
+    if entries == 0xFFFF or cursor == 0xFFFFFFFF:  # a zip64 directory (over 4 GB): left as USD wrote it
+        return
+    for _ in range(entries):  # central directory records: time and date at bytes 12-15
+        if data[cursor:cursor + 4] != b"PK\x01\x02":
+            raise OSError(f"{path}: no central zip header at {cursor}")
+        data[cursor + 12:cursor + 16] = _ZIP_DATE
+        name, extra, comment = struct.unpack_from("<HHH", data, cursor + 28)
+        cursor += 46 + name + extra + comment
+    path.write_bytes(bytes(data))

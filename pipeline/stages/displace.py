@@ -172,10 +172,32 @@ def _provenance(context: StageContext, config: DisplaceConfig) -> Provenance:
     return Provenance(NAME, config.as_dict(), inputs)
 
 
-def _examples_stage(results: list[dict[str, Any]], level: int) -> Any:
+TEXTURES_KEY = "posable:textures"
+"""``customLayerData`` key of ``examples.usda``: the SHA-256 of each texture it lists, as written with it."""
+
+
+def textures_match(examples: Path, textures: list[Path]) -> bool:
+    """True when every texture exists with the digest ``examples.usda`` recorded for it.
+
+    The stamp alone is not enough: a run with other inputs that rewrote some textures and then failed (bad input
+    in one scan) or was killed leaves the older examples.usda, whose stamp a later run with the first inputs
+    matches, beside textures it was not made with.
+    """
+    from pxr import Sdf
+
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(examples), metadataOnly=True)
+    except Exception:  # unreadable: not current
+        return False
+    recorded = dict(dict(layer.customLayerData).get(TEXTURES_KEY, {})) if layer else {}
+    return all(t.is_file() and recorded.get(t.name) == file_digest(t) for t in textures)
+
+
+def _examples_stage(results: list[dict[str, Any]], level: int, digests: dict[str, str]) -> Any:
     from pxr import Sdf, Tf, Usd, UsdGeom
 
     stage = Usd.Stage.CreateInMemory()
+    stage.GetRootLayer().customLayerData = {TEXTURES_KEY: dict(sorted(digests.items()))}
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     root = UsdGeom.Scope.Define(stage, EXAMPLES_PRIM).GetPrim()
     stage.SetDefaultPrim(root)
@@ -211,7 +233,7 @@ def run(context: StageContext, config: DisplaceConfig | None = None) -> StageRep
     config = replace(config, level=cage.atlas_level)
     prov = _provenance(context, config)
     textures = [layout.displacement_texture(scan.name) for scan in context.session.scans]
-    if layer_is_current(layout.examples_layer, prov) and all(t.is_file() for t in textures):
+    if layer_is_current(layout.examples_layer, prov) and textures_match(layout.examples_layer, textures):
         return StageReport(NAME, "skipped", "examples.usda and displacement/ up to date")
 
     rig = read_skeleton(layout.skeleton_layer)
@@ -230,7 +252,8 @@ def run(context: StageContext, config: DisplaceConfig | None = None) -> StageRep
         more = f" ({len(errors) - 1} more scans failed)" if len(errors) > 1 else ""
         raise InputError(errors[0].where, errors[0].what + more)
     results = [o.value for o in outcomes]
-    save_stage_atomically(_examples_stage(results, config.level), layout.examples_layer, prov)
+    digests = {t.name: file_digest(t) for t in textures}
+    save_stage_atomically(_examples_stage(results, config.level, digests), layout.examples_layer, prov)
     details = {r["scan"]: {"coverage": round(r["coverage"], 4), "seconds": round(r["seconds"], 2),
                            "meanAbsDisplacementMm": round(r["meanAbsDisplacementMm"], 3)} for r in results}
     lowest = min(results, key=lambda r: r["coverage"])

@@ -62,16 +62,64 @@ def _root_metadata(layer: Any, frame_rate: float, start: float, end: float) -> N
     layer.pseudoRoot.SetInfo("upAxis", "Y")
 
 
-def chunk_layer(frames: Sequence[int], points: NDArray[np.float32], normals: NDArray[np.float32] | None,
-                joint_paths: Sequence[str], rotations: NDArray[np.float32], translations: NDArray[np.float32],
-                frame_rate: float, info: Mapping[str, Any]) -> Any:
+class Vec3fFrames:
+    """``frames`` new ``Vt.Vec3fArray`` of ``count`` points each (``arrays``) and writable float32 numpy views of
+    their storage (``views[i]``, ``(count, 3)``): what a chunk's per-frame points or normals are computed into, so
+    that :func:`chunk_layer` stores them with no copy (``Vt.Vec3fArray.FromNumpy`` converts element by element:
+    ~2 ms a frame for 100k points, more than evaluating them).
+
+    USD's Python buffer of a ``VtArray`` is read-only (arrays are copy-on-write and may share storage); these
+    arrays are new and unshared, so writing their storage in place is what ``VtArray::data()`` would allow in C++.
+    Write the views before the arrays are authored (a layer then shares their storage), and not after.
+    """
+
+    def __init__(self, frames: int, count: int) -> None:
+        import ctypes
+
+        from pxr import Vt
+
+        self.arrays = [Vt.Vec3fArray(count) for _ in range(frames)]
+        self.views: list[NDArray[np.float32]] = []
+        for a in self.arrays:
+            read_only = np.asarray(a)
+            if read_only.shape != (count, 3) or read_only.dtype != np.float32:
+                raise TypeError(f"Vt.Vec3fArray exposes a {read_only.dtype} buffer of shape {read_only.shape}")
+            if count == 0:
+                self.views.append(np.zeros((0, 3), dtype=np.float32))
+                continue
+            if np.asarray(a).ctypes.data != read_only.ctypes.data:  # a buffer that moves is no storage to write
+                raise RuntimeError("Vt.Vec3fArray's buffer is not its storage")
+            storage = (ctypes.c_float * (3 * count)).from_address(read_only.ctypes.data)
+            self.views.append(np.ctypeslib.as_array(storage).reshape(count, 3))
+
+    def __len__(self) -> int:
+        return len(self.arrays)
+
+
+def _frame_values(values: Any, f_count: int, convert: Any) -> list[Any]:
+    """Per frame the Vt array of ``values``: a :class:`Vec3fFrames` as is, an ``(F, ...)`` numpy array converted."""
+    if isinstance(values, Vec3fFrames):
+        if len(values) != f_count:
+            raise ValueError("points and normals need one entry per frame")
+        return values.arrays
+    if values.shape[0] != f_count:
+        raise ValueError("points, rotations and translations need one entry per frame")
+    return [convert(np.ascontiguousarray(values[i], np.float32)) for i in range(f_count)]
+
+
+def chunk_layer(frames: Sequence[int], points: NDArray[np.float32] | Vec3fFrames,
+                normals: NDArray[np.float32] | Vec3fFrames | None, joint_paths: Sequence[str],
+                rotations: NDArray[np.float32], translations: NDArray[np.float32], frame_rate: float,
+                info: Mapping[str, Any], extents: NDArray[np.float32] | None = None) -> Any:
     """One chunk as an anonymous ``Sdf.Layer`` (crate), time samples at ``frames`` (module docstring).
 
-    ``points``/``normals (F, N, 3)`` float32 metres and unit normals of the render mesh; ``rotations (F, J, 4)``
-    float32 joint-local quaternions stored as USD holds them, ``(x, y, z, w)``; ``translations (F, J, 3)``
-    float32 joint-local translations in metres, in the order of ``joint_paths`` (the Skeleton's joints);
-    ``info``: what the chunk is, kept in ``customLayerData["posable:bake"]`` (numbers, strings, and 1-D arrays
-    stored as ``double[]``).
+    ``points``/``normals (F, N, 3)`` float32 metres and unit normals of the render mesh, or :class:`Vec3fFrames`
+    already holding them (stored without a copy); ``rotations (F, J, 4)`` float32 joint-local quaternions stored
+    as USD holds them, ``(x, y, z, w)``; ``translations (F, J, 3)`` float32 joint-local translations in metres, in
+    the order of ``joint_paths`` (the Skeleton's joints); ``info``: what the chunk is, kept in
+    ``customLayerData["posable:bake"]`` (numbers, strings, and 1-D arrays stored as ``double[]``); ``extents
+    (F, 2, 3)`` float32: each frame's minimum and maximum point (computed from ``points`` when None). Authored in
+    one ``Sdf.ChangeBlock``.
     """
     from pxr import Gf, Sdf, Vt
 
@@ -79,40 +127,47 @@ def chunk_layer(frames: Sequence[int], points: NDArray[np.float32], normals: NDA
     if not frames or any(b != a + 1 for a, b in itertools.pairwise(frames)):
         raise ValueError(f"frames must be consecutive, got {frames[:3]}...")
     f_count = len(frames)
-    if points.shape[0] != f_count or rotations.shape[0] != f_count or translations.shape[0] != f_count:
+    if rotations.shape[0] != f_count or translations.shape[0] != f_count:
         raise ValueError("points, rotations and translations need one entry per frame")
+    if extents is None:
+        if isinstance(points, Vec3fFrames):
+            raise ValueError("extents: needed with points already in Vt arrays")
+        extents = np.array([[[p[:, k].min() for k in range(3)], [p[:, k].max() for k in range(3)]]
+                            for p in points], dtype=np.float32).reshape(f_count, 2, 3)
+    point_values = _frame_values(points, f_count, Vt.Vec3fArray.FromNumpy)
+    normal_values = None if normals is None else _frame_values(normals, f_count, Vt.Vec3fArray.FromNumpy)
     layer = Sdf.Layer.CreateAnonymous(".usdc")
-    _root_metadata(layer, frame_rate, frames[0], frames[-1])
-    layer.customLayerData = {BAKE_KEY: {k: Vt.DoubleArray.FromNumpy(v) if isinstance(v, np.ndarray) else v
-                                        for k, v in info.items()}}
-    body = Sdf.PrimSpec(layer, ROOT.strip("/"), Sdf.SpecifierOver)
-    rig = Sdf.PrimSpec(body, "Rig", Sdf.SpecifierOver)
-    surface = Sdf.PrimSpec(rig, SURFACE.rsplit("/", 1)[1], Sdf.SpecifierOver)
-    p_attr = Sdf.AttributeSpec(surface, "points", Sdf.ValueTypeNames.Point3fArray)
-    e_attr = Sdf.AttributeSpec(surface, "extent", Sdf.ValueTypeNames.Float3Array)
-    n_attr = None
-    if normals is not None:
-        n_attr = Sdf.AttributeSpec(surface, "normals", Sdf.ValueTypeNames.Normal3fArray)
-        n_attr.SetInfo("interpolation", "vertex")
-    anim = Sdf.PrimSpec(rig, SHOT_ANIM.rsplit("/", 1)[1], Sdf.SpecifierDef, "SkelAnimation")
-    joints = Sdf.AttributeSpec(anim, "joints", Sdf.ValueTypeNames.TokenArray, Sdf.VariabilityUniform)
-    joints.default = Vt.TokenArray(list(joint_paths))
-    scales = Sdf.AttributeSpec(anim, "scales", Sdf.ValueTypeNames.Half3Array)
-    scales.default = Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * len(joint_paths))
-    r_attr = Sdf.AttributeSpec(anim, "rotations", Sdf.ValueTypeNames.QuatfArray)
-    t_attr = Sdf.AttributeSpec(anim, "translations", Sdf.ValueTypeNames.Float3Array)
-    for i, frame in enumerate(frames):
-        box = [[points[i][:, k].min() for k in range(3)], [points[i][:, k].max() for k in range(3)]]
-        t = float(frame)
-        layer.SetTimeSample(p_attr.path, t, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points[i], np.float32)))
-        if n_attr is not None:
-            layer.SetTimeSample(n_attr.path, t, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(normals[i],
-                                                                                               np.float32)))
-        layer.SetTimeSample(e_attr.path, t, Vt.Vec3fArray.FromNumpy(np.array(box, dtype=np.float32)))
-        layer.SetTimeSample(r_attr.path, t, Vt.QuatfArray.FromNumpy(np.ascontiguousarray(rotations[i],
-                                                                                            np.float32)))
-        layer.SetTimeSample(t_attr.path, t, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(translations[i],
-                                                                                            np.float32)))
+    with Sdf.ChangeBlock():
+        _root_metadata(layer, frame_rate, frames[0], frames[-1])
+        layer.customLayerData = {BAKE_KEY: {k: Vt.DoubleArray.FromNumpy(v) if isinstance(v, np.ndarray) else v
+                                            for k, v in info.items()}}
+        body = Sdf.PrimSpec(layer, ROOT.strip("/"), Sdf.SpecifierOver)
+        rig = Sdf.PrimSpec(body, "Rig", Sdf.SpecifierOver)
+        surface = Sdf.PrimSpec(rig, SURFACE.rsplit("/", 1)[1], Sdf.SpecifierOver)
+        p_attr = Sdf.AttributeSpec(surface, "points", Sdf.ValueTypeNames.Point3fArray)
+        e_attr = Sdf.AttributeSpec(surface, "extent", Sdf.ValueTypeNames.Float3Array)
+        n_attr = None
+        if normal_values is not None:
+            n_attr = Sdf.AttributeSpec(surface, "normals", Sdf.ValueTypeNames.Normal3fArray)
+            n_attr.SetInfo("interpolation", "vertex")
+        anim = Sdf.PrimSpec(rig, SHOT_ANIM.rsplit("/", 1)[1], Sdf.SpecifierDef, "SkelAnimation")
+        joints = Sdf.AttributeSpec(anim, "joints", Sdf.ValueTypeNames.TokenArray, Sdf.VariabilityUniform)
+        joints.default = Vt.TokenArray(list(joint_paths))
+        scales = Sdf.AttributeSpec(anim, "scales", Sdf.ValueTypeNames.Half3Array)
+        scales.default = Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * len(joint_paths))
+        r_attr = Sdf.AttributeSpec(anim, "rotations", Sdf.ValueTypeNames.QuatfArray)
+        t_attr = Sdf.AttributeSpec(anim, "translations", Sdf.ValueTypeNames.Float3Array)
+        boxes = np.ascontiguousarray(extents, dtype=np.float32)
+        rotations = np.ascontiguousarray(rotations, dtype=np.float32)
+        translations = np.ascontiguousarray(translations, dtype=np.float32)
+        for i, frame in enumerate(frames):
+            t = float(frame)
+            layer.SetTimeSample(p_attr.path, t, point_values[i])
+            if n_attr is not None:
+                layer.SetTimeSample(n_attr.path, t, normal_values[i])
+            layer.SetTimeSample(e_attr.path, t, Vt.Vec3fArray.FromNumpy(boxes[i]))
+            layer.SetTimeSample(r_attr.path, t, Vt.QuatfArray.FromNumpy(rotations[i]))
+            layer.SetTimeSample(t_attr.path, t, Vt.Vec3fArray.FromNumpy(translations[i]))
     return layer
 
 
