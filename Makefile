@@ -36,10 +36,16 @@ $(CHROMIUM):
 	command -v chromium >/dev/null || (command -v apt-get >/dev/null && apt-get update -qq && apt-get install -y -qq chromium) \
 	  || echo "warning: could not install chromium; the report's browser test will be skipped"
 
+# strace: the safety test traces every file a build writes (without it, that part is skipped).
+STRACE := /usr/bin/strace
+$(STRACE):
+	command -v strace >/dev/null || (command -v apt-get >/dev/null && apt-get update -qq && apt-get install -y -qq strace) \
+	  || echo "warning: could not install strace; the safety test's write trace will be skipped"
+
 demo: $(STAMP)
 	$(VENV)/bin/posable demo build/demo
 
-test: $(STAMP) $(OSD_HEADER) $(BLENDER_STAMP) $(CHROMIUM)
+test: $(STAMP) $(OSD_HEADER) $(BLENDER_STAMP) $(CHROMIUM) $(STRACE)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
