@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install blender demo test bench lint subject schemas clean
+.PHONY: install blender demo test bench results lint subject schemas clean
 
 # The venv is (re)installed whenever pyproject.toml changes.
 $(STAMP): pyproject.toml
@@ -49,6 +49,14 @@ test: $(STAMP) $(OSD_HEADER) $(BLENDER_STAMP) $(CHROMIUM) $(STRACE)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
+	$(PY) -m benchmarks.run
+
+# docs/results.md: the virtual paper session built and evaluated (build/paper/metrics.json), then every benchmark.
+results: $(STAMP)
+	rm -rf build/paper
+	$(VENV)/bin/posable synth build/paper/session --preset paper --workers 2
+	$(VENV)/bin/posable build build/paper/session build/paper/asset --workers 2
+	$(VENV)/bin/posable evaluate build/paper/asset --json build/paper/metrics.json
 	$(PY) -m benchmarks.run
 
 lint: $(STAMP)

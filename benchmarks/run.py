@@ -25,7 +25,8 @@ RESULTS = Path(__file__).resolve().parent / "results.json"
 BENCHMARKS = ("bench_scans", "bench_subdivision", "bench_solve", "bench_displace", "bench_posespace_weights",
               "bench_posespace", "bench_compose", "bench_bake", "bench_memory")
 """In order: ``bench_scans`` makes the paper session in the work folder that later benchmarks build on.
-``bench_memory`` measures the quick session, or the paper session with ``POSABLE_BENCH_MEMORY_PRESET=paper``."""
+``bench_memory`` measures the paper session bench_scans made (issue 11: a paper-session build and a level-5 bake
+under 4 GiB), or the quick one with ``POSABLE_BENCH_MEMORY_PRESET=quick``."""
 
 
 def machine() -> dict:
@@ -67,8 +68,8 @@ def main(names: list[str]) -> int:
         try:
             if name == "bench_solve":  # on the paper session bench_scans made; L-BFGS-B cut off at 10 min
                 value = module.run(work / "paper", fd_seconds=120.0, lbfgsb_seconds=600.0)
-            elif name == "bench_memory":  # builds a whole session: the quick one unless asked
-                value = module.run(work=work, preset=os.environ.get("POSABLE_BENCH_MEMORY_PRESET", "quick"))
+            elif name == "bench_memory":  # builds a whole session: the paper one unless asked
+                value = module.run(work=work, preset=os.environ.get("POSABLE_BENCH_MEMORY_PRESET", "paper"))
             elif "work" in inspect.signature(module.run).parameters:  # builds on the work folder's sessions
                 value = module.run(work=work)
             else:

@@ -44,10 +44,19 @@ class StageReport:
 
 
 def run_stage(name: str, context: StageContext, config: Any = None) -> StageReport:
-    """Run one stage by name (with its own config object, or its defaults) and time it."""
+    """Run one stage by name (with its own config object, or its defaults) and time it.
+
+    The stage runs with one BLAS thread: OpenBLAS sums a product in an order that depends on its thread count,
+    so the same markers solved with one or two threads differ in the last bits, and every layer downstream with
+    them (measured: the solve's residuals 1e-12 apart, then 30 files of a small asset). The stages' dense
+    algebra is small (a few hundred unknowns; as fast on one thread) and their parallelism is across items.
+    """
+    from threadpoolctl import threadpool_limits
+
     module = importlib.import_module(f"pipeline.stages.{name}")
     started = time.perf_counter()
-    report: StageReport = module.run(context) if config is None else module.run(context, config)
+    with threadpool_limits(limits=1, user_api="blas"):
+        report: StageReport = module.run(context) if config is None else module.run(context, config)
     return StageReport(report.stage, report.status, report.summary, time.perf_counter() - started, report.details)
 
 

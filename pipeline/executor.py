@@ -102,6 +102,14 @@ class SerialExecutor:
 _CONTEXT = multiprocessing.get_context("forkserver")
 
 
+def _one_blas_thread() -> None:
+    """Worker initialiser: one BLAS thread, as the stages run in-process (pipeline.build.run_stage), so an item
+    gives the same bits in a worker as serially."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
+
+
 class ProcessExecutor:
     """Runs items in a pool of local worker processes (``workers`` of them)."""
 
@@ -114,7 +122,7 @@ class ProcessExecutor:
             weights: Sequence[int] | None = None) -> list[Outcome[T, R]]:
         results: dict[int, Outcome[T, R]] = {}
         units = _weights(items, weights)
-        pool_args = {"max_workers": self.workers, "mp_context": _CONTEXT}
+        pool_args = {"max_workers": self.workers, "mp_context": _CONTEXT, "initializer": _one_blas_thread}
         with progress_bar(label, sum(units)) as progress, cf.ProcessPoolExecutor(**pool_args) as pool:
             futures = {pool.submit(_guarded, fn, item): i for i, item in enumerate(items)}
             for future in cf.as_completed(futures):

@@ -31,7 +31,9 @@ def builds(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     build(session, root / "a")  # in this process, serially
     elsewhere = root / "elsewhere"
     elsewhere.mkdir()
-    env = dict(os.environ, PYTHONHASHSEED="4242", TZ="Pacific/Chatham", LC_ALL="C.UTF-8", LANG="C.UTF-8")
+    # b also gets one OpenBLAS thread where a has the machine's default: the solve's sums must not depend on it.
+    env = dict(os.environ, PYTHONHASHSEED="4242", TZ="Pacific/Chatham", LC_ALL="C.UTF-8", LANG="C.UTF-8",
+               OPENBLAS_NUM_THREADS="1")
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", "../session", "../b", "--workers", "2"],
                           cwd=elsewhere, env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
