@@ -3,9 +3,9 @@
 The stable keys (ARCHITECTURE §5): ``memory.build_peak_mib`` and ``memory.bake_peak_mib``.
 
 - ``build``: every stage of ``posable build`` (serial, as by default) of the session into a new asset
-  (``WORK/memory/<preset>-asset``), in one child process: its peak resident set size (``ru_maxrss``, MiB) over the
-  whole build (``peak_mib``), the running peak after each stage (``peak_after_mib``: where it is reached) and the
-  seconds;
+  (``WORK/memory/<preset>-asset``), in one child process: its peak resident set size (``VmHWM``, MiB; not
+  ``ru_maxrss``, which a child inherits from its parent across fork and exec) over the whole build
+  (``peak_mib``), the running peak after each stage (``peak_after_mib``: where it is reached) and the seconds;
 - ``bake``: ``posable bake`` of the session's 120-frame take through that asset (level 5, the atlas level it was
   composed at; chunks of 25 frames, serial): peak resident set size and seconds;
 - the baseline, in the same run: ``floor_mib``, a child that only imports what those two import (Python, numpy,
@@ -38,34 +38,40 @@ GOAL_MIB = 4096.0
 TAKE = "reach_wave_twist"
 REPO = Path(__file__).resolve().parents[1]
 
-_BUILD = """
-import json, resource, sys, time
+_PEAK = '''
+def peak_mib():  # VmHWM: this process's own peak; ru_maxrss would carry the parent's across fork + exec
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+'''
+_BUILD = _PEAK + """
+import json, sys, time
 from pathlib import Path
 from pipeline.build import STAGE_MODULES, build
 session, asset = Path(sys.argv[1]), Path(sys.argv[2])
 peaks, started = {}, time.perf_counter()
 for stage in STAGE_MODULES:  # as one `posable build`: one process, the stages in order
     build(session, asset, stages=(stage,))
-    peaks[stage] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    peaks[stage] = peak_mib()
 print(json.dumps({"peak_after_mib": peaks, "seconds": time.perf_counter() - started}))
 """
-_BAKE = """
-import json, resource, sys, time
+_BAKE = _PEAK + """
+import json, sys, time
 from pipeline.cli import main
 started = time.perf_counter()
 code = main(sys.argv[1:])
 seconds = time.perf_counter() - started
 print(json.dumps({"code": code, "seconds": seconds,
-                  "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+                  "peak_mib": peak_mib()}))
 sys.exit(code)
 """
-_FLOOR = """
-import json, resource
+_FLOOR = _PEAK + """
+import json
 import numpy, scipy.optimize, scipy.sparse, OpenImageIO, numba
 from pxr import Usd, UsdGeom, UsdSkel
 import pipeline.bake, pipeline.body, pipeline.build, pipeline.cli
 from pipeline.stages import ingest, markers, solve, template, displace, compose
-print(json.dumps({"peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+print(json.dumps({"peak_mib": peak_mib()}))
 """
 
 
