@@ -13,6 +13,7 @@ import inspect
 import json
 import os
 import platform
+import re
 import sys
 import tempfile
 import time
@@ -81,8 +82,34 @@ def main(names: list[str]) -> int:
         section = name.removeprefix("bench_")
         merge(results, value if name == "bench_scans" else {section: value})
         RESULTS.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
-    print(json.dumps(results, indent=2, sort_keys=True))
+    print(ratio_table(results))
+    print(f"written: {RESULTS}")
     return 0
+
+
+RATIO_KEY = re.compile(r"(^|_)(ratio|speedup)(_|$)")
+"""A key that holds a ratio against a baseline (``ratio_vs_usdskel``, ``speedup_2workers``; not ``iterations``)."""
+
+
+def ratios(results: dict, prefix: str = "") -> list[tuple[str, float]]:
+    """Every ratio against a baseline in ``results`` (keys naming ``ratio`` or ``speedup``), as dotted paths."""
+    out = []
+    for key, value in sorted(results.items()):
+        path = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out += ratios(value, path + ".")
+        elif isinstance(value, (int, float)) and not isinstance(value, bool) and RATIO_KEY.search(key):
+            out.append((path, float(value)))
+    return out
+
+
+def ratio_table(results: dict) -> str:
+    """The table ``make bench`` ends with: each ratio against its baseline (>1: ours faster or larger)."""
+    rows = ratios({k: v for k, v in results.items() if k not in ("machine", "date", "posable")})
+    width = max((len(path) for path, _ in rows), default=10)
+    lines = [f"{'ratio against the baseline':<{width}}  value", f"{'-' * width}  -----"]
+    lines += [f"{path:<{width}}  {value:.3g}" for path, value in rows]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
