@@ -98,8 +98,10 @@ def _usdskel(asset: Path, motion: Path, level: int, folder: Path) -> dict:
 
 def _peak_memory(asset: Path, motion: Path) -> float:
     """MiB: peak resident set of a serial ``posable bake`` of the take in a child process."""
-    code = ("import resource, sys; from pipeline.cli import main; rc = main(sys.argv[1:]); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+    # VmHWM, the child's own peak: ru_maxrss carries the parent's across fork and exec (benchmarks/bench_memory.py).
+    code = ("import sys; from pipeline.cli import main; rc = main(sys.argv[1:]); "
+            "print(next(int(line.split()[1]) for line in open('/proc/self/status') if line.startswith('VmHWM:'))); "
+            "sys.exit(rc)")
     shutil.rmtree(asset / "anim" / "memory", ignore_errors=True)
     proc = subprocess.run([sys.executable, "-c", code, "bake", str(asset), str(motion), "--take", "memory",
                            "--chunk", str(CHUNK)], cwd=REPO, capture_output=True, text=True, check=True)
