@@ -27,6 +27,13 @@ def _f(value: Any, digits: int = 2) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
+def _signed_pct(bone: dict[str, float] | None) -> str:
+    """``(solved - true) / true`` in per cent, signed (``error_pct`` is its magnitude)."""
+    if not bone or not bone.get("true_mm"):
+        return "-"
+    return f"{100.0 * (bone['solved_mm'] - bone['true_mm']) / bone['true_mm']:+.2f}"
+
+
 def figure_rows(m: dict[str, Any]) -> dict[str, str]:
     """One table cell per figure of one session's evaluate JSON."""
     s, d, i = m.get("solve", {}), m.get("displacement", {}), m.get("interpolation", {})
@@ -44,8 +51,7 @@ def figure_rows(m: dict[str, Any]) -> dict[str, str]:
                                                  f"({_f(_get(s, 'floor.residual_rms_mm'))}: "
                                                  f"{_f(s.get('residual_vs_floor'))}x)",
         "bone length error: upper arm / forearm / shoulder width (%)":
-            " / ".join(f"{_get(bones, b + '.error_pct'):+.2f}" if _get(bones, b + ".error_pct") is not None else "-"
-                       for b in ("upper_arm", "forearm", "shoulder_width")),
+            " / ".join(_signed_pct(bones.get(b)) for b in ("upper_arm", "forearm", "shoulder_width")),
         "bone length error max (mm)": _f(_get(s, "bone_length_error_mm.max")),
         "held-out IK marker RMS (floor) (mm)": f"{_f(s.get('heldout_ik_rms_mm'))} "
                                                f"({_f(_get(s, 'floor.heldout_ik_rms_mm'))})",
