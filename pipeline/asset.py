@@ -162,20 +162,25 @@ class Provenance:
         }
 
 
-def read_layer_stamp(path: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """The provenance stamp of a USD layer, read from its header only; ``None`` if absent."""
+def read_layer_header(path: str | os.PathLike[str], key: str) -> dict[str, Any] | None:
+    """``customLayerData[key]`` of a USD layer, read from its header only; ``None`` if absent or unreadable."""
     from pxr import Sdf
 
     if not Path(path).is_file():
         return None
     try:
         layer = Sdf.Layer.OpenAsAnonymous(str(path), metadataOnly=True)
-    except Exception:  # an unreadable layer is simply not current; the stage rewrites it
+    except Exception:  # an unreadable layer is simply not current; its writer rewrites it
         return None
     if layer is None:
         return None
-    stamp = dict(layer.customLayerData).get("posable")
-    return dict(stamp) if stamp else None
+    value = dict(layer.customLayerData).get(key)
+    return dict(value) if value else None
+
+
+def read_layer_stamp(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The provenance stamp of a USD layer, read from its header only; ``None`` if absent."""
+    return read_layer_header(path, "posable")
 
 
 def layer_identity(path: str | os.PathLike[str]) -> str:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from motion_samples import SMALL_BVH
 
 from pipeline.errors import InputError
 from pipeline.formats.bvh import (
@@ -40,27 +41,6 @@ def _same(a: Bvh, b: Bvh) -> None:
     np.testing.assert_array_equal(a.motion, b.motion)
 
 
-SMALL_BVH = """HIERARCHY
-ROOT Hips
-{
-  OFFSET 0 0 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT Spine
-  {
-    OFFSET 0 10 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
-    {
-      OFFSET 0 20 0
-    }
-  }
-}
-MOTION
-Frames: 2
-Frame Time: 0.04
-0 100 0 0 0 0 0 0 0
-1 100 2 0 90 0 0 0 90
-"""
 
 
 # ----------------------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from motion_samples import SMALL_BVH
 
 from pipeline.errors import InputError
 
@@ -238,27 +239,7 @@ OBJ = (
     + f"f {FACES[2, 0] + 1} {FACES[2, 1] + 1} {FACES[2, 2] + 1}\n"
 ).encode()
 
-BVH = b"""HIERARCHY
-ROOT Hips
-{
-  OFFSET 0 0 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT Spine
-  {
-    OFFSET 0 10 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
-    {
-      OFFSET 0 20 0
-    }
-  }
-}
-MOTION
-Frames: 2
-Frame Time: 0.04
-0 100 0 0 0 0 0 0 0
-1 100 2 0 90 0 0 0 90
-"""
+BVH = SMALL_BVH.encode()
 
 
 def _trajectories():

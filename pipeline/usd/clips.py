@@ -172,17 +172,11 @@ def chunk_layer(frames: Sequence[int], points: NDArray[np.float32] | Vec3fFrames
 
 
 def read_chunk_info(path: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """A chunk's ``customLayerData["posable:bake"]``, read from its header only; None if unreadable."""
-    from pxr import Sdf
+    """A chunk's ``customLayerData["posable:bake"]``, read from its header only; None if unreadable (the bake
+    rewrites it)."""
+    from pipeline.asset import read_layer_header
 
-    try:
-        layer = Sdf.Layer.OpenAsAnonymous(str(path), metadataOnly=True)
-    except Exception:  # an unreadable chunk is simply not there; the bake rewrites it
-        return None
-    if layer is None:
-        return None
-    info = dict(layer.customLayerData).get(BAKE_KEY)
-    return dict(info) if info else None
+    return read_layer_header(path, BAKE_KEY)
 
 
 def stitch(take_layer: Path, chunks: Sequence[Path], start: int, end: int, frame_rate: float,
