@@ -56,6 +56,8 @@ results: $(STAMP)
 	rm -rf build/paper
 	$(VENV)/bin/posable synth build/paper/session --preset paper --workers 2
 	$(VENV)/bin/posable build build/paper/session build/paper/asset --workers 2
+	$(VENV)/bin/posable bake build/paper/asset build/paper/session/motion/reach_wave_twist.bvh --take reach_wave_twist
+	$(VENV)/bin/posable bake build/paper/asset build/paper/session/motion/reach_wave_twist.trc --take reach_wave_twist_trc
 	$(VENV)/bin/posable evaluate build/paper/asset --json build/paper/metrics.json
 	$(PY) -m benchmarks.run
 

@@ -1551,8 +1551,9 @@ class PosableBody:
     def solve_poses(self, marker_positions: ArrayLike, labels: Sequence[str] | None = None) -> Any:
         """Poses for marker frames by IK with this asset's kinematics and local markers held fixed
         (:func:`pipeline.core.posesolve.solve_pose`; the unedited skeleton). ``marker_positions (F, M, 3)`` or
-        ``(M, 3)`` metres, NaN where unseen, in the order of ``labels`` (the rig's marker order when None).
-        Returns the :class:`~pipeline.core.posesolve.PoseFit` (``.poses``, ``.residual``)."""
+        ``(M, 3)`` metres, NaN where unseen, in the order of ``labels`` (the rig's marker order when None); a
+        rig marker missing from ``labels`` is unseen (a scan-only marker set has no mirrored twins). Returns the
+        :class:`~pipeline.core.posesolve.PoseFit` (``.poses``, ``.residual``)."""
         from pipeline.core.posesolve import LocalMarkers, solve_pose
         from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
 
@@ -1561,11 +1562,11 @@ class PosableBody:
             raise ValueError("this body has no local markers (BodyData.marker_labels is empty)")
         pos = np.asarray(marker_positions, dtype=np.float64)
         if labels is not None:
-            order = list(labels)
-            missing = [m for m in d.marker_labels if m not in order]
-            if missing:
-                raise ValueError(f"labels: marker {missing[0]!r} of the rig is missing")
-            pos = pos[..., [order.index(m) for m in d.marker_labels], :]
+            column = {label: m for m, label in enumerate(labels)}
+            if not any(m in column for m in d.marker_labels):
+                raise ValueError(f"labels: none of the {len(column)} labels is a marker of the rig")
+            padded = np.concatenate([pos, np.full((*pos.shape[:-2], 1, 3), np.nan)], axis=-2)
+            pos = padded[..., [column.get(m, len(column)) for m in d.marker_labels], :]
         spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(d.marker_labels, d.marker_joints, strict=True)))
         local = LocalMarkers(d.marker_labels, d.marker_joints, d.local_markers)
         return solve_pose(spec, d.kinematics, local, pos)

@@ -181,7 +181,7 @@ def error_picture(body: PosableBody, truth_dir: Path, pose_name: str | None = No
                   ) -> NDArray[np.uint8]:
     """A held-out pose solved from its markers: static and knn coloured by distance to the true surface."""
     from pipeline.evaluate.interpolation import TrueSurface
-    from pipeline.evaluate.truth import heldout_truth, subject_truth, truth_index
+    from pipeline.evaluate.truth import heldout_truth, mocap_marker_labels, subject_truth, truth_index
 
     index = truth_index(truth_dir)
     names = sorted(index["heldout"])
@@ -189,7 +189,7 @@ def error_picture(body: PosableBody, truth_dir: Path, pose_name: str | None = No
     truth = heldout_truth(truth_dir, name)
     surface = TrueSurface(np.asarray(truth["surface"], dtype=np.float64),
                           np.asarray(subject_truth(truth_dir)["triangles"], dtype=np.int64))
-    pose = body.solve_poses(truth["markers"][None], list(index["marker_labels"])).poses
+    pose = body.solve_poses(truth["markers"][None], mocap_marker_labels(index)).poses
     tri = body.triangles(body.level)
     panels, labels, points = [], [], []
     for method in ("static", "knn"):

@@ -1,7 +1,8 @@
 """``posable demo``: the newcomer's first run, on the built-in virtual subject.
 
 Writes into ``OUT/``: ``session/`` (a quick virtual session), ``asset/`` (every stage, the composed
-``asset.usda`` and a bake of the session's motion take into ``anim/<take>/shot.usda``), ``metrics.json``,
+``asset.usda`` and two bakes of the session's motion take, from its BVH into ``anim/<take>/shot.usda`` and from
+its TRC markers into ``anim/<take>_trc/``), ``metrics.json``,
 ``pictures/`` and ``report/index.html``. Each step prints what it did; the end prints the metrics table
 and the paths.
 """
@@ -31,6 +32,9 @@ from pipeline.synth.motion import TAKE
 from pipeline.synth.session import synthesize
 from pipeline.take_pictures import take_contact_sheet
 
+TAKE_MARKERS = f"{TAKE}_trc"
+"""The same take baked from its marker trajectories (IK) instead of its BVH joint angles."""
+
 
 def run_demo(out: Path, workers: int | str | None = "auto", console: Console | None = None) -> dict[str, Path]:
     """Run the demo into ``out``; returns the paths it wrote (session, asset, pictures)."""
@@ -58,6 +62,11 @@ def run_demo(out: Path, workers: int | str | None = "auto", console: Console | N
     console.rule(f"[bold]bake the motion take {TAKE} (BVH, retargeted)")
     baked = bake(asset, session / "motion" / f"{TAKE}.bvh", BakeOptions(TAKE), make_executor(workers))
     timings.add_row("bake", f"{len(baked.chunks)} chunks -> anim/{TAKE}/shot.usda", f"{time.perf_counter() - step:.1f}")
+    step = time.perf_counter()
+    console.rule(f"[bold]bake the same take from its markers (TRC, IK with the solved kinematics) as {TAKE_MARKERS}")
+    baked = bake(asset, session / "motion" / f"{TAKE}.trc", BakeOptions(TAKE_MARKERS), make_executor(workers))
+    timings.add_row("bake", f"{len(baked.chunks)} chunks -> anim/{TAKE_MARKERS}/shot.usda",
+                    f"{time.perf_counter() - step:.1f}")
 
     step = time.perf_counter()
     console.rule("[bold]evaluate against the truth")

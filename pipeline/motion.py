@@ -89,7 +89,7 @@ def solve_markers(labels: tuple[str, ...] | list[str], positions: Array, rig: Ri
 
     Frame by frame with :func:`pipeline.core.posesolve.solve_pose` (kinematics and local markers
     fixed), each frame warm-started from the previous frame's solution. ``dataset``: apply that
-    data set's locks (None: only the ``"all"`` locks, e.g. the unscanned right arm).
+    data set's locks (None: none; a joint with no marker seen on or below it keeps the previous frame's rotation).
     """
     from pipeline.core.posesolve import solve_pose
 

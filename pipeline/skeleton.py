@@ -31,6 +31,15 @@ _TOP_KEYS = {"format", "joints", "locks"}
 _JOINT_KEYS = {"name", "parent", "kind", "translation", "translation_fixed", "axis", "mirror"}
 MIRROR_DIAGONAL = (-1.0, 1.0, 1.0)
 """The mirror through the sagittal plane, x -> -x, as a diagonal matrix."""
+SIDE_PREFIXES = ("L", "R")
+"""Marker labels of the left and right sides start with these letters (``LUPA01`` and its twin ``RUPA01``)."""
+
+
+def twin_label(label: str) -> str | None:
+    """The label of a left-side marker's mirror twin (``LFRM03`` -> ``RFRM03``), or None for a label that does
+    not start with the left prefix (:data:`SIDE_PREFIXES`)."""
+    left, right = SIDE_PREFIXES
+    return right + label[len(left):] if label.startswith(left) and len(label) > len(left) else None
 
 
 @dataclass(frozen=True)

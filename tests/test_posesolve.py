@@ -293,6 +293,48 @@ def test_solve_pose_with_fixed_kinematics(spec, exact, exact_solution):
         solve_pose(spec, exact_solution.kinematics, replace(local, joints=("hip", *local.joints[1:])), blind)
 
 
+def test_mirrored_twins_move_as_the_mirror_image(spec, exact, exact_solution):
+    """A twin at the mirrored pose is the mirror image of its marker at the pose; IK with the twins seen finds
+    the unscanned right arm, which the scanned side's markers alone leave where it was."""
+    from pipeline.body import mirror_pose
+    from pipeline.core.posesolve import LocalMarkers, with_mirrored_twins
+
+    local = exact_solution.local_markers
+    named = LocalMarkers(tuple(("L" if j.startswith("l_") else "C") + f"{m:02d}" for m, j in enumerate(local.joints)),
+                         local.joints, local.positions)
+    both = with_mirrored_twins(named, spec)
+    left = [m for m, j in enumerate(local.joints) if j.startswith("l_")]
+    assert both.labels[len(local.labels):] == tuple("R" + named.labels[m][1:] for m in left)
+    assert with_mirrored_twins(both, spec) == both  # twins are not twinned again
+    names = list(spec.names)
+    parents = np.array([-1 if j.parent is None else names.index(j.parent) for j in spec.joints])
+
+    # The mirror of a whole pose is exact when the spine lies in the sagittal plane (x = 0).
+    translations = exact_solution.kinematics.bone_translations.copy()
+    translations[[j for j, n in enumerate(names) if not n.startswith(("l_", "r_"))], 0] = 0.0
+    kinematics = kin.Kinematics(translations, exact_solution.kinematics.axes)
+
+    def world(poses, markers):
+        frames = kin.frames(parents, kinematics, poses)
+        joint = np.array([names.index(j) for j in markers.joints])
+        return np.einsum("fmab,mb->fma", frames[:, joint, :3, :3], markers.positions) + frames[:, joint][..., :3, 3]
+
+    poses = exact.poses
+    mirrored = mirror_pose(poses, names)
+    twins = world(mirrored, both)[:, len(local.labels):]
+    np.testing.assert_allclose(twins, world(poses, named)[:, left] * np.array([-1.0, 1.0, 1.0]), atol=1e-12)
+    # A pose with the right arm raised: its markers (twins included) give it back; without the twins the right
+    # arm is not driven and stays at the initial (zero) rotation.
+    raised = replace(poses.scan(2), rotations=poses.scan(2).rotations.copy())
+    raised.rotations[0, names.index("r_shoulder")] = quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), -0.6)
+    seen = world(raised, both)[0]
+    fit = solve_pose(spec, kinematics, both, seen)
+    assert fit.residual[0] < 1e-9 and fit.locked == ()
+    assert _same_rotations(fit.poses.rotations, raised.rotations) < 1e-6
+    scanned_only = solve_pose(spec, kinematics, local, seen[:len(local.labels)])
+    assert np.allclose(scanned_only.poses.rotations[0, names.index("r_shoulder")], [1.0, 0.0, 0.0, 0.0])
+
+
 def local_index(spec, name: str) -> int:
     return spec.names.index(name)
 

@@ -256,7 +256,7 @@ def test_session_writes_the_take(session):
     np.testing.assert_array_equal(truth["surface_frames"], [1, 31, 61, 91])
     assert truth["surfaces"].shape[0] == 4 and truth["surfaces"].dtype == np.float32
     index = json.loads((session / "truth" / "truth.json").read_text())
-    assert truth["markers"].shape == (FRAME_COUNT, len(index["marker_labels"]), 3)
+    assert truth["markers"].shape == (FRAME_COUNT, len(index["mocap_marker_labels"]), 3)
     assert 0.01 < truth["marker_missing"].mean() < 0.1
 
 

@@ -162,6 +162,29 @@ def test_markers_sit_on_skin_their_joint_carries(morph):
     assert gaps.min() >= 0.75 * 4 * radius - 1e-9
 
 
+def test_mocap_twins_mirror_the_left_markers(session):
+    """The held-out poses' markers: the scans' markers, then a twin of each left-arm marker at the mirror image
+    of its skin point (exact at the rest pose, which is mirror-symmetric)."""
+    subject = load_subject({})
+    y_min, _ = scanned_height_range(subject)
+    placement = place_markers(subject.rest_points, subject.triangles, subject.weights, subject.bone_names,
+                              y_min + 0.02, PRESETS["quick"].dot_radius, np.random.default_rng(0))
+    mocap = placement.with_mirrored_twins(subject.triangles, subject.mirror)
+    left = [m for m, j in enumerate(placement.joints) if j.startswith("l_")]
+    assert len(left) == 36 and mocap.labels[:len(placement.labels)] == placement.labels
+    assert [mocap.labels[len(placement.labels) + i] for i in range(3)] == ["R" + placement.labels[m][1:]
+                                                                          for m in left[:3]]
+    assert all(j.startswith("r_") for j in mocap.joints[len(placement.labels):])
+    assert all(sets == () for sets in mocap.sets[len(placement.labels):])
+    rest = mocap.positions(subject.rest_points, subject.triangles)
+    twins = rest[len(placement.labels):]
+    np.testing.assert_allclose(twins, rest[left] * np.array([-1.0, 1.0, 1.0]), atol=1e-9)
+    truth = json.loads((session / "truth" / "truth.json").read_text())
+    assert truth["mocap_marker_labels"][:138] == truth["marker_labels"] and len(truth["mocap_marker_labels"]) == 174
+    with np.load(session / "truth" / "heldout" / "heldout_01.npz") as held:
+        assert held["markers"].shape == (174, 3)
+
+
 def test_cli_rejects_bad_morph(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "synth", str(tmp_path / "s"), "--morph",
                            "muscle=7"], capture_output=True, text=True)

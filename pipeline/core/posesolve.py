@@ -107,6 +107,31 @@ class LocalMarkers:
     positions: Array
 
 
+def with_mirrored_twins(local: LocalMarkers, spec: SkeletonSpec) -> LocalMarkers:
+    """``local`` followed by the mirror twin of each marker on a joint that another joint mirrors.
+
+    A scanning session paints markers on the scanned (left) side only; a motion-capture actor wears them on
+    both. The twin of ``LUPA01`` on ``l_shoulder`` is ``RUPA01`` (:func:`pipeline.skeleton.twin_label`) on
+    the joint that mirrors ``l_shoulder``, at the mirrored local position ``diag(-1, 1, 1) m``: the skeleton's
+    right side is the left's mirror image (mirrored bone translations, rotations ``M R M``), so a twin sits at
+    the mirror image of its marker whenever the pose is mirrored. Markers without a left label, on unmirrored
+    joints, or whose twin label is already taken get no twin.
+    """
+    from pipeline.skeleton import MIRROR_DIAGONAL, twin_label
+
+    twin_joint = {j.mirror: j.name for j in spec.joints if j.mirror}
+    taken = set(local.labels)
+    rows = [(m, twin_label(label)) for m, label in enumerate(local.labels)]
+    rows = [(m, t) for m, t in rows if t is not None and t not in taken and local.joints[m] in twin_joint]
+    if not rows:
+        return local
+    index = np.array([m for m, _ in rows], dtype=np.int64)
+    positions = np.asarray(local.positions, dtype=np.float64)
+    return LocalMarkers(local.labels + tuple(t for _, t in rows),
+                        local.joints + tuple(twin_joint[local.joints[m]] for m, _ in rows),
+                        np.concatenate([positions, positions[index] * np.array(MIRROR_DIAGONAL)]))
+
+
 @dataclass(frozen=True)
 class Outlier:
     """A marker in a scan whose residual distance (metres) exceeds the outlier threshold."""
@@ -874,10 +899,12 @@ def solve_pose(spec: SkeletonSpec, kinematics: Kinematics, local_markers: LocalM
     """Poses for new marker frames with the kinematics and local markers held fixed (held-out poses, mocap).
 
     ``frame_positions (M, 3)`` or ``(F, M, 3)`` metres in ``local_markers`` order, NaN where not
-    seen. ``dataset``: apply that data set's locks (None: only the ``"all"`` locks). ``initial``:
+    seen. ``dataset``: apply that data set's locks (None: none; the ``"all"`` locks say which side was scanned,
+    and motion capture sees both, :func:`with_mirrored_twins`). ``initial``:
     poses to start from (length 1, broadcast, or F), e.g. the previous frame's; without it each
     frame starts from a joint-by-joint rigid fit. A joint with no marker seen on or below it
-    keeps its initial rotation (zero without ``initial``) and is listed in ``PoseFit.locked``.
+    keeps its initial rotation (zero without ``initial``) and is listed in ``PoseFit.locked`` (unless no marker
+    of ``local_markers`` rides on or below it at all).
     Frames are independent; they are solved together (one block each) with Levenberg-Marquardt.
     """
     frames_in = np.asarray(frame_positions, dtype=np.float64)
@@ -891,7 +918,7 @@ def solve_pose(spec: SkeletonSpec, kinematics: Kinematics, local_markers: LocalM
     for label, joint in zip(local_markers.labels, local_markers.joints, strict=True):
         if joint not in names:
             raise InputError(f"marker '{label}'", f"rides on unknown joint '{joint}'")
-    locks = spec.locked(dataset) if dataset is not None else frozenset(dict(spec.locks).get("all", ()))
+    locks = spec.locked(dataset) if dataset is not None else frozenset()
     seen = np.all(np.isfinite(frames_in), axis=-1)
     observed = np.where(seen[..., None], frames_in, 0.0)
     f_count = frames_in.shape[0]
@@ -910,6 +937,7 @@ def solve_pose(spec: SkeletonSpec, kinematics: Kinematics, local_markers: LocalM
         start = kin.params_of(model, kinematics, Poses(initial.base_translation[take], initial.rotations[take],
                                                        initial.angles[take]), local)
     counts = seen.astype(np.int64) @ model.below[:, marker_joint].T.astype(np.int64)  # (F, J)
+    rigged = model.below[:, marker_joint].any(axis=1)  # (J,)
     pose_free = np.ones((f_count, model.pose_size), dtype=bool)
     locked_pairs = []
     for j in np.flatnonzero(model.rot_size > 0):
@@ -918,7 +946,8 @@ def solve_pose(spec: SkeletonSpec, kinematics: Kinematics, local_markers: LocalM
         pose_free[blind, o:o + model.rot_size[j]] = False
         if j == 0:
             pose_free[blind, kin.BASE_TRANSLATION] = False
-        locked_pairs += [(int(f), names[j]) for f in np.flatnonzero(blind)]
+        if rigged[j]:  # a joint no marker of the rig rides on or below is not driven at all: nothing to report
+            locked_pairs += [(int(f), names[j]) for f in np.flatnonzero(blind)]
     pose, chart = start.pose.copy(), start.chart.copy()
     if initial is None:
         for f in range(f_count):

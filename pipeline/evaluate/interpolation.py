@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from pipeline.asset import AssetLayout
 from pipeline.core.closest import MeshProximity
 from pipeline.errors import InputError
-from pipeline.evaluate.truth import heldout_truth, scan_truth, subject_truth, truth_index
+from pipeline.evaluate.truth import heldout_truth, mocap_marker_labels, scan_truth, subject_truth, truth_index
 from pipeline.session import Session
 
 NAME = "interpolation"
@@ -186,11 +186,9 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path, level: int =
     index = truth_index(truth_dir)
     triangles = np.asarray(subject_truth(truth_dir)["triangles"], dtype=np.int64)
     regions = sample_regions(body, level)
-    labels = list(index["marker_labels"])
-
     names = sorted(index["heldout"])
     truths = [heldout_truth(truth_dir, n) for n in names]
-    fit = body.solve_poses(np.array([t["markers"] for t in truths]), labels)
+    fit = body.solve_poses(np.array([t["markers"] for t in truths]), mocap_marker_labels(index))
     surfaces = [TrueSurface(np.asarray(t["surface"], dtype=np.float64), triangles) for t in truths]
     held = _measure(body, fit.poses, surfaces, METHODS, level)
     totals, by_region = _table(held, regions)
@@ -218,7 +216,7 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path, level: int =
     scan_surfaces = [TrueSurface(np.asarray(t["surface"], dtype=np.float64), triangles) for t in scan_truths]
     loo = _measure(body, poses, scan_surfaces, ("template", "static", *LOO_METHODS), level, exclude=list(scans))
     own = _measure(body, poses, scan_surfaces, ("knn",), level)
-    ik = body.solve_poses(np.array([t["markers"] for t in scan_truths]), labels)
+    ik = body.solve_poses(np.array([t["markers"] for t in scan_truths]), list(index["marker_labels"]))
     at_ik = _measure(body, ik.poses, scan_surfaces, ("knn",), level)
     datasets = {s: next(e.dataset for e in body.data.examples if e.scan == s) for s in scans}
     by_dataset = {ds: {m: distance_stats(np.concatenate([d[i] for i, s in enumerate(scans) if datasets[s] == ds]))

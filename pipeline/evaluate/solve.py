@@ -9,7 +9,7 @@ import numpy as np
 
 from pipeline.asset import AssetLayout
 from pipeline.errors import InputError
-from pipeline.evaluate.truth import heldout_truth, scan_truth, truth_index
+from pipeline.evaluate.truth import heldout_truth, mocap_marker_labels, scan_truth, truth_index
 from pipeline.session import Session
 
 NAME = "solve"
@@ -94,9 +94,12 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
 
 
 def _heldout_frames(truth_dir: Path, index: dict[str, Any], labels: tuple[str, ...]) -> np.ndarray:
-    """The held-out poses' true marker positions (F, M, 3) in ``labels`` order."""
-    column = [index["marker_labels"].index(label) for label in labels]
-    return np.array([heldout_truth(truth_dir, name)["markers"][column] for name in sorted(index["heldout"])])
+    """The held-out poses' true marker positions (F, M, 3) in ``labels`` order (NaN for a label the truth lacks:
+    a rig's mirror twins in a truth written before them)."""
+    mocap = {label: m for m, label in enumerate(mocap_marker_labels(index))}
+    column = [mocap.get(label, len(mocap)) for label in labels]
+    frames = [heldout_truth(truth_dir, name)["markers"] for name in sorted(index["heldout"])]
+    return np.array([np.concatenate([f, np.full((1, 3), np.nan)])[column] for f in frames])
 
 
 def rigid_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joint: dict[str, np.ndarray],
@@ -114,7 +117,7 @@ def rigid_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joi
     """
     import dataclasses
 
-    from pipeline.core.posesolve import solve, solve_pose
+    from pipeline.core.posesolve import solve, solve_pose, with_mirrored_twins
     from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
     from pipeline.stages.solve import read_observations
 
@@ -136,8 +139,9 @@ def rigid_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joi
         joints.append(joint)
     pinned = dataclasses.replace(spec, joints=tuple(joints))
     result = solve(pinned, obs, underdetermined="allow")
-    frames = _heldout_frames(truth_dir, truth_index(truth_dir), result.local_markers.labels)
-    fit = solve_pose(pinned, result.kinematics, result.local_markers, frames)
+    local = with_mirrored_twins(result.local_markers, pinned)
+    frames = _heldout_frames(truth_dir, truth_index(truth_dir), local.labels)
+    fit = solve_pose(pinned, result.kinematics, local, frames)
     per_dataset = {}
     for dataset in dict.fromkeys(obs.datasets):
         rows = np.array(obs.datasets) == dataset

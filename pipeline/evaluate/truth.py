@@ -20,6 +20,12 @@ def truth_index(truth_dir: Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
+def mocap_marker_labels(index: dict[str, Any]) -> list[str]:
+    """The labels of the held-out poses' and motion takes' markers (both arms: the scans' markers and their mirror
+    twins), in the order of their ``markers`` arrays; a truth written before the twins has the scans' labels."""
+    return list(index.get("mocap_marker_labels", index["marker_labels"]))
+
+
 def scan_truth(truth_dir: Path, scan: str) -> dict[str, np.ndarray]:
     """``truth/scans/<scan>.npz``: the true surface (V, 3), joint centres, markers and their visibility."""
     path = truth_dir / "scans" / f"{scan}.npz"

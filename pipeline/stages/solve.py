@@ -81,7 +81,7 @@ def _provenance(context: StageContext, config: SolveConfig) -> Provenance:
 
 
 def run(context: StageContext, config: SolveConfig | None = None) -> StageReport:
-    from pipeline.core.posesolve import solve
+    from pipeline.core.posesolve import solve, with_mirrored_twins
     from pipeline.usd.skeleton import skeleton_stage
 
     config = config or SolveConfig()
@@ -112,11 +112,13 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
         "underdetermined": [f"{s}:{j}" for s, j in result.underdetermined],
         "unused_markers": list(unused),
     }
+    # The rig carries the unscanned side's markers too, mirrored, for motion capture (docs/design.md).
+    local = with_mirrored_twins(result.local_markers, spec)
+    report["mirrored_twins"] = len(local.labels) - len(result.local_markers.labels)
     stage = skeleton_stage(
         [joint_path(spec.joints, n) for n in names], parents, result.scans, obs.reference, result.frames,
         result.kinematics.bone_translations, result.kinematics.axes, result.poses.base_translation,
-        result.poses.rotations, result.poses.angles, result.local_markers.labels, result.local_markers.joints,
-        result.local_markers.positions, report)
+        result.poses.rotations, result.poses.angles, local.labels, local.joints, local.positions, report)
     save_stage_atomically(stage, layout.skeleton_layer, prov)
     return StageReport(NAME, "ran", f"{len(result.scans)} scans, {len(obs.labels)} markers: residual RMS "
                                     f"{result.rms * 1000:.2f} mm, {result.iterations} iterations, "

@@ -98,6 +98,32 @@ class MarkerPlacement:
         corners = points[triangles[self.triangle]]  # (M, 3, 3)
         return np.einsum("mk,mkd->md", self.barycentric, corners)
 
+    def with_mirrored_twins(self, triangles: np.ndarray, mirror: np.ndarray) -> MarkerPlacement:
+        """The markers a motion-capture actor wears: these, then the mirror twin of each marker on a left
+        joint (``l_*``, label ``L*``: :func:`pipeline.skeleton.twin_label`), on the other side's joint, on the
+        mirror-image triangle with the same weight on each mirrored corner, painted for no data set (scans
+        never carry them). ``mirror (V,)``: the subject's vertex at the mirror image of each vertex."""
+        from pipeline.skeleton import twin_label
+
+        by_corners = {tuple(sorted(t)): i for i, t in enumerate(np.asarray(triangles).tolist())}
+        rows = []
+        for m, (label, joint) in enumerate(zip(self.labels, self.joints, strict=True)):
+            twin = twin_label(label)
+            if twin is None or not joint.startswith("l_") or twin in self.labels:
+                continue
+            corners = mirror[triangles[self.triangle[m]]]
+            t = by_corners.get(tuple(sorted(corners.tolist())))
+            if t is None:
+                raise ValueError(f"marker {label}: its triangle has no mirror image in the subject's triangulation")
+            # The twin triangle lists the mirrored corners in its own order; carry each weight to its corner.
+            weight = dict(zip(corners.tolist(), self.barycentric[m], strict=True))
+            rows.append((twin, "r_" + joint[2:], self.colours[m], t, [weight[v] for v in triangles[t].tolist()]))
+        return MarkerPlacement(
+            self.labels + tuple(r[0] for r in rows), self.joints + tuple(r[1] for r in rows),
+            self.colours + tuple(r[2] for r in rows), self.sets + tuple(() for _ in rows),
+            np.concatenate([self.triangle, np.array([r[3] for r in rows], dtype=self.triangle.dtype)]),
+            np.concatenate([self.barycentric, np.array([r[4] for r in rows]).reshape(-1, 3)]))
+
 
 def _farthest_points(candidates: np.ndarray, points: np.ndarray, taken: np.ndarray, count: int,
                      min_gap: float) -> list[int]:

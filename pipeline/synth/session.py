@@ -172,8 +172,10 @@ def synthesize(root: str | os.PathLike[str], preset: str = "quick", seed: int = 
     _write_markerset(out / "markerset.toml", placement, spec.dot_radius)
     _write_reference_labels(out / "labels" / "reference.csv", placement, summaries[0])
     _write_session_toml(out / "session.toml", preset, seed, subject, spec, plan)
-    _write_truth(out / "truth", preset, seed, subject, placement, plan, heldout, summaries[0]["joint_names"])
-    take = write_take(out, subject, placement, seed, summaries[0]["joint_names"])
+    # Held-out poses and the motion take are motion capture: markers on both arms (docs/virtual-session.md).
+    mocap = placement.with_mirrored_twins(subject.triangles, subject.mirror)
+    _write_truth(out / "truth", preset, seed, subject, placement, mocap, plan, heldout, summaries[0]["joint_names"])
+    take = write_take(out, subject, mocap, seed, summaries[0]["joint_names"])
     return {
         "root": str(out), "preset": preset, "scans": len(plan), "heldout": len(heldout),
         "points_per_scan": {s["name"]: s["points"] for s in summaries},
@@ -232,14 +234,15 @@ def _write_session_toml(path: Path, preset: str, seed: int, subject: Subject, sp
 
 
 def _write_truth(folder: Path, preset: str, seed: int, subject: Subject, placement: MarkerPlacement,
-                 plan: list[PlannedScan], heldout: list[tuple[str, dict[str, float]]], joint_names: list[str]) -> None:
+                 mocap: MarkerPlacement, plan: list[PlannedScan], heldout: list[tuple[str, dict[str, float]]],
+                 joint_names: list[str]) -> None:
     for name, pose in heldout:
         points = posing.posed_points(subject, pose)
         joints = posing.joint_centres(subject, pose)
         write_npz(folder / "heldout" / f"{name}.npz", {
             "surface": points.astype(np.float32),
             "joint_centres": np.array([joints[n] for n in joint_names]),
-            "markers": placement.positions(points, subject.triangles),
+            "markers": mocap.positions(points, subject.triangles),
         })
     write_npz(folder / "subject.npz", {
         "rest_points": subject.rest_points,
@@ -256,6 +259,7 @@ def _write_truth(folder: Path, preset: str, seed: int, subject: Subject, placeme
         "pose_parameters": list(POSE_PARAMETERS),
         "joint_names": joint_names,
         "marker_labels": list(placement.labels),
+        "mocap_marker_labels": list(mocap.labels),
         "scans": {s.name: {"dataset": s.dataset, "pose": s.pose} for s in plan},
         "heldout": {name: {"pose": pose} for name, pose in heldout},
     }
