@@ -13,7 +13,9 @@ retarget, ``PosableBody.evaluate_many`` per frame, normals, the skeleton animati
 Baseline, in the same run: ``UsdSkel.BakeSkinning`` of a linear-blend-skinned mesh with the same point count (the
 level-L samples in the bind pose, 4 influences each; :func:`benchmarks.bench_posespace._usdskel_stage`) over the
 same frames, baked in memory and exported to ``.usdc`` (``usdskel_frames_per_second``; ``ratio_vs_usdskel_*``: the
-bake's frames per second over it, cold with two workers, and warm with one and two). Also the bytes per baked
+bake's frames per second over it, cold with two workers, and warm with one and two); and the same mesh with vertex
+normals, which UsdSkel skins and bakes too, so that it writes what the posable bake writes, points and normals
+(``usdskel_normals_frames_per_second``, ``ratio_vs_usdskel_normals_*``). Also the bytes per baked
 frame and the peak resident memory of a serial bake in a child process (``memory_peak_mib``). Wall times on
 a shared machine: the neighbours' load counts too.
 
@@ -68,8 +70,9 @@ def _timed_bake(asset: Path, motion: Path, executor=None) -> tuple[float, object
     return time.perf_counter() - started, report
 
 
-def _usdskel(asset: Path, motion: Path, level: int, folder: Path) -> dict:
-    """UsdSkel.BakeSkinning of an LBS mesh with the level's point count over the take's frames, then its export."""
+def _usdskel(asset: Path, motion: Path, level: int, folder: Path, normals: bool = False) -> dict:
+    """UsdSkel.BakeSkinning of an LBS mesh with the level's point count over the take's frames, then its export;
+    ``normals``: the mesh has vertex normals, baked with the points."""
     from pxr import Gf, UsdSkel
 
     from benchmarks.bench_posespace import _usdskel_stage
@@ -79,7 +82,7 @@ def _usdskel(asset: Path, motion: Path, level: int, folder: Path) -> dict:
 
     body = PosableBody.load(asset, level=level)
     poses = load_motion(motion, load_rig(asset / "rig" / "skeleton.usda"), MOCAP_RETARGET).poses
-    stage, root, mesh, n = _usdskel_stage(body, poses, level)
+    stage, root, mesh, n = _usdskel_stage(body, poses, level, normals)
     frames = len(poses)
     started = time.perf_counter()
     if not UsdSkel.BakeSkinning(root, Gf.Interval(0, frames - 1)):
@@ -88,7 +91,8 @@ def _usdskel(asset: Path, motion: Path, level: int, folder: Path) -> dict:
     out = folder / f"usdskel_level{level}.usdc"
     stage.GetRootLayer().Export(str(out))
     done = time.perf_counter()
-    if len(mesh.GetPointsAttr().GetTimeSamples()) != frames:
+    if len(mesh.GetPointsAttr().GetTimeSamples()) != frames or (
+            normals and len(mesh.GetNormalsAttr().GetTimeSamples()) != frames):
         raise RuntimeError("UsdSkel.BakeSkinning did not bake every frame")
     result = {"frames_per_second": frames / (done - started), "frames_per_second_in_memory": frames / (baked - started),
               "points": n, "bytes_per_frame": out.stat().st_size / frames}
@@ -130,6 +134,8 @@ def run(work: Path) -> dict:
             warm2 = min(_timed_bake(asset, motion, dask)[0] for _ in range(REPEAT))
             skel = max((_usdskel(asset, motion, level, work) for _ in range(REPEAT)),
                        key=lambda r: r["frames_per_second"])
+            skel_n = max((_usdskel(asset, motion, level, work, normals=True) for _ in range(REPEAT)),
+                         key=lambda r: r["frames_per_second"])
             key = f"level{level}"
             out[f"frames_per_second_{key}_1worker"] = frames / cold
             out[f"frames_per_second_{key}_1worker_warm"] = frames / warm
@@ -140,9 +146,13 @@ def run(work: Path) -> dict:
             out[f"ratio_vs_usdskel_{key}"] = frames / cold2 / skel["frames_per_second"]
             out[f"ratio_vs_usdskel_{key}_1worker_warm"] = frames / warm / skel["frames_per_second"]
             out[f"ratio_vs_usdskel_{key}_2workers_warm"] = frames / warm2 / skel["frames_per_second"]
+            # The same output as the bake's (points and normals, about the same bytes per frame).
+            out[f"usdskel_normals_frames_per_second_{key}"] = skel_n["frames_per_second"]
+            out[f"ratio_vs_usdskel_normals_{key}_1worker_warm"] = frames / warm / skel_n["frames_per_second"]
+            out[f"ratio_vs_usdskel_normals_{key}_2workers_warm"] = frames / warm2 / skel_n["frames_per_second"]
             out[key] = {"frames": frames, "points": skel["points"], "seconds_1worker": cold,
                         "seconds_1worker_warm": warm, "seconds_2workers": cold2, "seconds_2workers_warm": warm2,
-                        "dask_equals_serial": same, "usdskel": skel}
+                        "dask_equals_serial": same, "usdskel": skel, "usdskel_normals": skel_n}
             shutil.rmtree(asset / "anim" / TAKE, ignore_errors=True)
     out["ratio_vs_usdskel"] = out["ratio_vs_usdskel_level5"]
     out["memory_peak_mib"] = _peak_memory(assets[5], motion)

@@ -88,9 +88,10 @@ def _rates(calls: list[tuple], seconds: float, rounds: int = 4) -> list[float]:
     return [items / b for (_, items), b in zip(calls, best, strict=True)]
 
 
-def _usdskel_stage(body, poses, level: int):
+def _usdskel_stage(body, poses, level: int, normals: bool = False):
     """An in-memory stage: the body's skeleton, one SkelAnimation with a time sample per pose, and an LBS mesh
-    of the level-``level`` bind-pose samples (4 influences each)."""
+    of the level-``level`` bind-pose samples (4 influences each); with ``normals``, also its bind-pose vertex
+    normals, which ``UsdSkel.BakeSkinning`` then skins and bakes with the points (what the posable bake writes)."""
     from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
 
     from pipeline.core.cage import influence_matrix
@@ -136,6 +137,11 @@ def _usdskel_stage(body, poses, level: int):
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(quads), 4, dtype=np.int32)))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(quads.ravel(), dtype=np.int32)))
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    if normals:
+        from pipeline.core.meshnormals import vertex_normals
+
+        mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(vertex_normals(points, quads).astype(np.float32)))
+        mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
     binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
     binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
     binding.CreateJointIndicesPrimvar(False, 4).Set(Vt.IntArray.FromNumpy(top.astype(np.int32).ravel()))

@@ -1184,11 +1184,11 @@ class PosableBody:
         if blend == "paper":
             w = ps.blend_weights(membership, lv.faces, self.blend_width, lv.bind_positions)
         else:
-            w = np.empty(membership.shape)
-            for i, m in enumerate(membership):
-                outside = ps.boundary_distances(np.stack([~m, m]), lv.faces, lv.bind_positions,
-                                                limit=2.0 * self.blend_width)[0]
-                w[i] = 1.0 - ps.cosine_blend(outside, self.blend_width)
+            # Each group's distance outside its region (row 2g), its region the other set (row 2g + 1): every
+            # sample is covered by each pair, so one call over all pairs (one graph) gives each pair's own answer.
+            pairs = np.stack([r for m in membership for r in (~m, m)])
+            outside = ps.boundary_distances(pairs, lv.faces, lv.bind_positions, limit=2.0 * self.blend_width)[0::2]
+            w = 1.0 - ps.cosine_blend(outside, self.blend_width)
         lv.weights[blend] = w
         return w
 

@@ -126,6 +126,12 @@ def speeds_table(r: dict[str, Any]) -> str:
          f"{_f(g('bake.frames_per_second_level5_2workers'), 0)} frames/s",
          f"UsdSkel.BakeSkinning + export {_f(g('bake.usdskel_frames_per_second_level5'), 0)}/s",
          f"{_f(g('bake.ratio_vs_usdskel_level5_2workers_warm'))}x / {_f(g('bake.ratio_vs_usdskel_level5'))}x"),
+        ("same, against UsdSkel baking normals too (the bake's output), 1 / 2 workers warm",
+         f"{_f(g('bake.frames_per_second_level5_1worker_warm'), 0)} / "
+         f"{_f(g('bake.frames_per_second_level5_2workers_warm'), 0)} frames/s",
+         f"UsdSkel points + normals {_f(g('bake.usdskel_normals_frames_per_second_level5'), 0)}/s",
+         f"{_f(g('bake.ratio_vs_usdskel_normals_level5_1worker_warm'))}x / "
+         f"{_f(g('bake.ratio_vs_usdskel_normals_level5_2workers_warm'))}x"),
         ("bake, level 4, 2 workers, warm / cold", f"{_f(g('bake.frames_per_second_level4_2workers_warm'), 0)} / "
          f"{_f(g('bake.frames_per_second_level4_2workers'), 0)} frames/s",
          f"UsdSkel {_f(g('bake.usdskel_frames_per_second_level4'), 0)}/s",
