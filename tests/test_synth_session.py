@@ -162,6 +162,14 @@ def test_markers_sit_on_skin_their_joint_carries(morph):
     assert gaps.min() >= 0.75 * 4 * radius - 1e-9
 
 
+def test_the_reference_scan_sees_the_markers(session):
+    """Markers go where the reference scan will see them (the scan a person labels): 131 of the 138 are visible
+    in this session's reference scan (noise and grazing dropouts hide a few), 110 without that preference."""
+    truth = _truth(session, "reference")
+    assert truth["marker_painted"].all()
+    assert truth["marker_visible"].sum() >= 125, int(truth["marker_visible"].sum())
+
+
 def test_mocap_twins_mirror_the_left_markers(session):
     """The held-out poses' markers: the scans' markers, then a twin of each left-arm marker at the mirror image
     of its skin point (exact at the rest pose, which is mirror-symmetric)."""

@@ -18,6 +18,7 @@ girdle gets a few markers where the arm's share is smallest, and the chest the m
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -126,9 +127,12 @@ class MarkerPlacement:
 
 
 def _farthest_points(candidates: np.ndarray, points: np.ndarray, taken: np.ndarray, count: int,
-                     min_gap: float) -> list[int]:
+                     min_gap: float, partial: bool = False) -> list[int]:
     """Greedy farthest-point sampling of ``count`` of ``candidates`` (indices into ``points``),
-    away from the already ``taken`` positions ``(K, 3)``."""
+    away from the already ``taken`` positions ``(K, 3)``; ``partial``: stop short (instead of raising) when no
+    candidate is ``min_gap`` from the others."""
+    if count == 0 or (partial and len(candidates) == 0):
+        return []
     pos = points[candidates]
     if len(taken):
         nearest = np.min(np.linalg.norm(pos[:, None, :] - taken[None, :, :], axis=2), axis=1)
@@ -139,6 +143,8 @@ def _farthest_points(candidates: np.ndarray, points: np.ndarray, taken: np.ndarr
     for _ in range(count):
         best = int(np.argmax(nearest))
         if nearest[best] < min_gap:
+            if partial:
+                break
             raise ValueError(f"region too small for {count} markers {min_gap * 1000:.0f} mm apart")
         chosen.append(int(candidates[best]))
         nearest = np.minimum(nearest, np.linalg.norm(pos - pos[best], axis=1))
@@ -169,13 +175,17 @@ def _assign_colours(positions: np.ndarray) -> list[str]:
 
 
 def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_names: tuple[str, ...],
-                  min_height: float, dot_radius: float, rng: np.random.Generator) -> MarkerPlacement:
+                  min_height: float, dot_radius: float, rng: np.random.Generator,
+                  visible: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> MarkerPlacement:
     """Place the torso markers, then the arm-and-shoulder markers, on the subject at rest.
 
     ``rest_points (V, 3)`` metres, ``triangles (T, 3)``, ``weights`` (V, B) skin weights (sparse
     or dense), ``min_height`` the lowest height a marker may have (metres), ``dot_radius`` metres.
     Markers are chosen among area-uniform random surface samples, at least ``4 * dot_radius``
-    apart.
+    apart. ``visible(triangle (C,), barycentric (C, 3)) -> (C,) bool``: the samples the reference scan will
+    see (:func:`pipeline.synth.session.reference_visibility`), preferred in every region (the reference scan
+    is where a person labels the markers, and a marker it misses is rarely named anywhere); a region takes
+    unseen samples only when the seen ones run out.
     """
     corners = rest_points[triangles]
     edges = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
@@ -184,6 +194,7 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
     bary = rng.dirichlet((1.0, 1.0, 1.0), size=CANDIDATES)
     positions = np.einsum("nk,nkd->nd", bary, corners[tri])
     normals = edges[tri] / np.maximum(2.0 * area[tri], 1e-300)[:, None]
+    seen = np.ones(CANDIDATES, dtype=bool) if visible is None else np.asarray(visible(tri, bary), dtype=bool)
     w = weights.tocsr() if hasattr(weights, "tocsr") else np.asarray(weights)
     index = {name: i for i, name in enumerate(bone_names)}
     min_gap = 4.0 * dot_radius
@@ -217,7 +228,13 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
             tries = [(ok & edge, min_gap), (ok & edge, 0.75 * min_gap), (ok, min_gap), (ok, 0.75 * min_gap)]
             for n, (mask, gap) in enumerate(tries):
                 try:
-                    chosen = _farthest_points(np.flatnonzero(mask), positions, taken, r.count, gap)
+                    # As many as fit where the reference scan sees them (on the region's edges first, then
+                    # anywhere on it), then the rest wherever they fit.
+                    chosen: list[int] = []
+                    for pool, last in ((mask & seen, False), (ok & seen, False), (mask & ~seen, True)):
+                        near = np.vstack([taken, positions[chosen]])
+                        chosen += _farthest_points(np.flatnonzero(pool), positions, near, r.count - len(chosen), gap,
+                                                   partial=not last)
                     break
                 except ValueError:
                     if n == len(tries) - 1:

@@ -90,6 +90,34 @@ def _expected_dot_samples(config: ScannerConfig) -> float:
     return np.pi * config.dot_radius**2 / (config.pitch_horizontal * config.pitch_vertical)
 
 
+def reference_visibility(subject: Subject, pose: dict[str, float], config: ScannerConfig, seed: int):
+    """A test of which skin points the scanner sees whole in the pose of the reference scan, as a studio checks
+    where its markers will show: ``seen(triangle (C,), barycentric (C, 3)) -> (C,) bool``, true where one head
+    records at least :data:`VISIBLE_FRACTION` of the samples a dot there would get, none on the edge of its range
+    data (the criterion of ``truth/scans/*.npz`` ``marker_visible``). Scans the bare subject once, with its own
+    random generator (the session's is left as it was)."""
+    from scipy.spatial import cKDTree
+
+    points = posing.posed_points(subject, pose)
+    probe = scan(points, subject.triangles, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.uint8), config,
+                 np.random.default_rng([seed, 0x766973]))  # "vis"
+    edge = boundary_vertices(probe.faces, len(probe.points))
+    trees = [cKDTree(probe.points[(probe.view == v) & ~edge]) for v in range(config.heads)]
+    whole_trees = [cKDTree(probe.points[probe.view == v]) for v in range(config.heads)]
+    need = VISIBLE_FRACTION * _expected_dot_samples(config)
+
+    def seen(triangle: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
+        at = np.einsum("ck,ckd->cd", barycentric, points[subject.triangles[triangle]])
+        out = np.zeros(len(at), dtype=bool)
+        for inner, whole in zip(trees, whole_trees, strict=True):
+            counts = inner.query_ball_point(at, config.dot_radius, return_length=True)
+            complete = whole.query_ball_point(at, config.dot_radius, return_length=True) == counts
+            out |= (counts >= need) & complete
+        return out
+
+    return seen
+
+
 def _scan_one(job: ScanJob) -> dict[str, Any]:
     """Pose the subject, scan it, write the PLY and the scan's truth; returns a summary."""
     subject = load_subject(job.morph)
@@ -152,9 +180,11 @@ def synthesize(root: str | os.PathLike[str], preset: str = "quick", seed: int = 
     y_min, y_max = scanned_height_range(subject)
     config = ScannerConfig(y_min=y_min, y_max=y_max, pitch_horizontal=spec.pitch_horizontal,
                            pitch_vertical=spec.pitch_vertical, noise_sigma=NOISE_SIGMA, dot_radius=spec.dot_radius)
-    placement = place_markers(subject.rest_points, subject.triangles, subject.weights, subject.bone_names,
-                              y_min + 0.02, spec.dot_radius, rng)
     full_plan = scan_plan(preset)
+    reference = next(s for s in full_plan if s.dataset == "reference")
+    placement = place_markers(subject.rest_points, subject.triangles, subject.weights, subject.bone_names,
+                              y_min + 0.02, spec.dot_radius, rng,
+                              visible=reference_visibility(subject, reference.pose, config, seed))
     # Seeds follow the scan's place in the full plan, so a scan's bytes do not depend on ``only``.
     keep = [i for i, s in enumerate(full_plan) if only is None or s.name in only or s.dataset == "reference"]
     plan = [full_plan[i] for i in keep]
