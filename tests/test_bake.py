@@ -394,8 +394,13 @@ def _die_once(task):
     from pipeline.bake import bake_chunk
 
     marker = task.path.parent / "died-once"
-    if not marker.exists():
-        marker.write_text(str(os.getpid()))
+    try:  # created exclusively: when two workers start at once, exactly one of them dies
+        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        fd = None
+    if fd is not None:
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
         stem = task.path.name[: -len(".usdc")]
         (task.path.parent / f".{stem}.tmp-{os.getpid()}-deadbeef.usdc").write_bytes(b"PXR-USDC half")
         os.kill(os.getpid(), signals.SIGKILL)

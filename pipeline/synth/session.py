@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -90,7 +91,8 @@ def _expected_dot_samples(config: ScannerConfig) -> float:
     return np.pi * config.dot_radius**2 / (config.pitch_horizontal * config.pitch_vertical)
 
 
-def reference_visibility(subject: Subject, pose: dict[str, float], config: ScannerConfig, seed: int):
+def reference_visibility(subject: Subject, pose: dict[str, float], config: ScannerConfig,
+                         seed: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """A test of which skin points the scanner sees whole in the pose of the reference scan, as a studio checks
     where its markers will show: ``seen(triangle (C,), barycentric (C, 3)) -> (C,) bool``, true where one head
     records at least :data:`VISIBLE_FRACTION` of the samples a dot there would get, none on the edge of its range
