@@ -153,10 +153,12 @@ def stack_poses(poses: Sequence[Poses]) -> Poses:
 
 def mirror_joint_index(joint_names: Sequence[str]) -> IntArray:
     """``(J,)`` the index of each joint's mirror (``l_x`` <-> ``r_x``; others are their own)."""
+    from pipeline.cage import mirror_joint
+
     names = list(joint_names)
     out = np.arange(len(names))
     for j, name in enumerate(names):
-        other = "r_" + name[2:] if name.startswith("l_") else "l_" + name[2:] if name.startswith("r_") else name
+        other = mirror_joint(name)
         if other not in names:
             raise ValueError(f"joint_names: {name!r} has no mirror joint {other!r}")
         out[j] = names.index(other)
@@ -1554,7 +1556,7 @@ class PosableBody:
         ``(M, 3)`` metres, NaN where unseen, in the order of ``labels`` (the rig's marker order when None); a
         rig marker missing from ``labels`` is unseen (a scan-only marker set has no mirrored twins). Returns the
         :class:`~pipeline.core.posesolve.PoseFit` (``.poses``, ``.residual``)."""
-        from pipeline.core.posesolve import LocalMarkers, solve_pose
+        from pipeline.core.posesolve import LocalMarkers, frames_in_order, solve_pose
         from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
 
         d = self.data
@@ -1562,11 +1564,9 @@ class PosableBody:
             raise ValueError("this body has no local markers (BodyData.marker_labels is empty)")
         pos = np.asarray(marker_positions, dtype=np.float64)
         if labels is not None:
-            column = {label: m for m, label in enumerate(labels)}
-            if not any(m in column for m in d.marker_labels):
-                raise ValueError(f"labels: none of the {len(column)} labels is a marker of the rig")
-            padded = np.concatenate([pos, np.full((*pos.shape[:-2], 1, 3), np.nan)], axis=-2)
-            pos = padded[..., [column.get(m, len(column)) for m in d.marker_labels], :]
+            if not set(labels) & set(d.marker_labels):
+                raise ValueError(f"labels: none of the {len(labels)} labels is a marker of the rig")
+            pos = frames_in_order(labels, pos, d.marker_labels)
         spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(d.marker_labels, d.marker_joints, strict=True)))
         local = LocalMarkers(d.marker_labels, d.marker_joints, d.local_markers)
         return solve_pose(spec, d.kinematics, local, pos)

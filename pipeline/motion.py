@@ -91,20 +91,16 @@ def solve_markers(labels: tuple[str, ...] | list[str], positions: Array, rig: Ri
     fixed), each frame warm-started from the previous frame's solution. ``dataset``: apply that
     data set's locks (None: none; a joint with no marker seen on or below it keeps the previous frame's rotation).
     """
-    from pipeline.core.posesolve import solve_pose
+    from pipeline.core.posesolve import frames_in_order, solve_pose
 
     positions = np.asarray(positions, dtype=np.float64)
     if positions.ndim != 3 or positions.shape[1:] != (len(labels), 3):
         raise InputError(where, f"expected marker frames (F, {len(labels)}, 3), got {positions.shape}")
-    column = {label: m for m, label in enumerate(labels)}
-    known = [column.get(label, -1) for label in rig.local_markers.labels]
-    if not any(c >= 0 for c in known):
+    if not set(labels) & set(rig.local_markers.labels):
         raise InputError(where, f"none of its {len(labels)} markers is a marker of the rig "
                                 f"({', '.join(rig.local_markers.labels[:5])}, ...)")
-    f_count, m_count = positions.shape[0], len(known)
-    observed = np.full((f_count, m_count, 3), np.nan)
-    have = np.array([c >= 0 for c in known])
-    observed[:, have] = positions[:, [c for c in known if c >= 0]]
+    observed = frames_in_order(labels, positions, rig.local_markers.labels)
+    f_count = positions.shape[0]
     seen = np.all(np.isfinite(observed), axis=-1)
     j_count = len(rig.names)
     base = np.zeros((f_count, 3))

@@ -261,6 +261,13 @@ def _trc() -> bytes:
     return format_trc(_trajectories(), "mm", "fuzz.trc").encode()
 
 
+def _seeded(tmp: Path, data, make, suffix: str, max_size: int) -> Path:
+    """A fuzzed copy of the valid file ``make(tmp)`` writes (once per temporary folder) as ``fuzz.<suffix>``."""
+    seed = tmp / f"seed.{suffix}"
+    valid = seed.read_bytes() if seed.exists() else make(tmp)
+    return _file(tmp, f"fuzz.{suffix}", data.draw(inputs(valid, max_size=max_size)))
+
+
 def _c3d(tmp: Path) -> bytes:
     from pipeline.formats.c3d import write_c3d
 
@@ -372,9 +379,7 @@ def test_read_trc(tmp, data):
 def test_read_c3d(tmp, data):
     from pipeline.formats.c3d import read_c3d
 
-    if not (tmp / "seed.c3d").exists():
-        _c3d(tmp)
-    path = _file(tmp, "fuzz.c3d", data.draw(inputs((tmp / "seed.c3d").read_bytes(), max_size=2000)))
+    path = _seeded(tmp, data, _c3d, "c3d", 2000)
     check(lambda: read_c3d(path), path)
 
 
@@ -387,9 +392,7 @@ def test_read_c3d(tmp, data):
 def test_read_atlas(tmp, data):
     from pipeline.formats.exr import read_atlas
 
-    if not (tmp / "seed.exr").exists():
-        _exr(tmp)
-    path = _file(tmp, "fuzz.exr", data.draw(inputs((tmp / "seed.exr").read_bytes(), max_size=1500)))
+    path = _seeded(tmp, data, _exr, "exr", 1500)
     check(lambda: read_atlas(path), path)
 
 
@@ -398,9 +401,7 @@ def test_read_atlas(tmp, data):
 def test_read_npz(tmp, data):
     from pipeline.formats.arrays import read_npz
 
-    if not (tmp / "seed.npz").exists():
-        _npz(tmp)
-    path = _file(tmp, "fuzz.npz", data.draw(inputs((tmp / "seed.npz").read_bytes(), max_size=800)))
+    path = _seeded(tmp, data, _npz, "npz", 800)
     check(lambda: read_npz(path), path)
 
 

@@ -107,6 +107,16 @@ class LocalMarkers:
     positions: Array
 
 
+def frames_in_order(labels: tuple[str, ...] | list[str], positions: Array, wanted: tuple[str, ...] | list[str]
+                    ) -> Array:
+    """Marker frames ``positions (..., L, 3)`` labelled ``labels (L)`` reordered to ``wanted (M)``:
+    ``(..., M, 3)``, NaN for a wanted marker the frames do not have (unseen)."""
+    pos = np.asarray(positions, dtype=np.float64)
+    column = {label: m for m, label in enumerate(labels)}
+    padded = np.concatenate([pos, np.full((*pos.shape[:-2], 1, 3), np.nan)], axis=-2)
+    return padded[..., [column.get(label, len(column)) for label in wanted], :]
+
+
 def with_mirrored_twins(local: LocalMarkers, spec: SkeletonSpec) -> LocalMarkers:
     """``local`` followed by the mirror twin of each marker on a joint that another joint mirrors.
 

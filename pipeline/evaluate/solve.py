@@ -96,10 +96,10 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
 def _heldout_frames(truth_dir: Path, index: dict[str, Any], labels: tuple[str, ...]) -> np.ndarray:
     """The held-out poses' true marker positions (F, M, 3) in ``labels`` order (NaN for a label the truth lacks:
     a rig's mirror twins in a truth written before them)."""
-    mocap = {label: m for m, label in enumerate(mocap_marker_labels(index))}
-    column = [mocap.get(label, len(mocap)) for label in labels]
-    frames = [heldout_truth(truth_dir, name)["markers"] for name in sorted(index["heldout"])]
-    return np.array([np.concatenate([f, np.full((1, 3), np.nan)])[column] for f in frames])
+    from pipeline.core.posesolve import frames_in_order
+
+    frames = np.array([heldout_truth(truth_dir, name)["markers"] for name in sorted(index["heldout"])])
+    return frames_in_order(mocap_marker_labels(index), frames, labels)
 
 
 def rigid_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joint: dict[str, np.ndarray],

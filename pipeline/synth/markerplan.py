@@ -104,6 +104,7 @@ class MarkerPlacement:
         joint (``l_*``, label ``L*``: :func:`pipeline.skeleton.twin_label`), on the other side's joint, on the
         mirror-image triangle with the same weight on each mirrored corner, painted for no data set (scans
         never carry them). ``mirror (V,)``: the subject's vertex at the mirror image of each vertex."""
+        from pipeline.cage import mirror_joint
         from pipeline.skeleton import twin_label
 
         by_corners = {tuple(sorted(t)): i for i, t in enumerate(np.asarray(triangles).tolist())}
@@ -118,7 +119,7 @@ class MarkerPlacement:
                 raise ValueError(f"marker {label}: its triangle has no mirror image in the subject's triangulation")
             # The twin triangle lists the mirrored corners in its own order; carry each weight to its corner.
             weight = dict(zip(corners.tolist(), self.barycentric[m], strict=True))
-            rows.append((twin, "r_" + joint[2:], self.colours[m], t, [weight[v] for v in triangles[t].tolist()]))
+            rows.append((twin, mirror_joint(joint), self.colours[m], t, [weight[v] for v in triangles[t].tolist()]))
         return MarkerPlacement(
             self.labels + tuple(r[0] for r in rows), self.joints + tuple(r[1] for r in rows),
             self.colours + tuple(r[2] for r in rows), self.sets + tuple(() for _ in rows),

@@ -104,17 +104,16 @@ def reference_visibility(subject: Subject, pose: dict[str, float], config: Scann
     probe = scan(points, subject.triangles, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.uint8), config,
                  np.random.default_rng([seed, 0x766973]))  # "vis"
     edge = boundary_vertices(probe.faces, len(probe.points))
-    trees = [cKDTree(probe.points[(probe.view == v) & ~edge]) for v in range(config.heads)]
-    whole_trees = [cKDTree(probe.points[probe.view == v]) for v in range(config.heads)]
+    views = [np.flatnonzero(probe.view == v) for v in range(config.heads)]
+    trees = [cKDTree(probe.points[rows]) for rows in views]
     need = VISIBLE_FRACTION * _expected_dot_samples(config)
 
     def seen(triangle: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
         at = np.einsum("ck,ckd->cd", barycentric, points[subject.triangles[triangle]])
         out = np.zeros(len(at), dtype=bool)
-        for inner, whole in zip(trees, whole_trees, strict=True):
-            counts = inner.query_ball_point(at, config.dot_radius, return_length=True)
-            complete = whole.query_ball_point(at, config.dot_radius, return_length=True) == counts
-            out |= (counts >= need) & complete
+        for rows, tree in zip(views, trees, strict=True):
+            for c, near in enumerate(tree.query_ball_point(at, config.dot_radius)):
+                out[c] |= len(near) >= need and not edge[rows[near]].any()
         return out
 
     return seen
