@@ -14,8 +14,11 @@ Figures, each with its baseline run in the same process:
 * ``rays_per_second_per_core``: :func:`pipeline.core.displacement.cast_displacements` from the level-5 samples of
   the posed template to one scan (two rays a sample, Embree with float64 re-intersection), the process pinned to
   one CPU; baseline a naive numpy Moeller-Trumbore caster (every ray against every triangle) on a subset of the
-  rays, checked to give the same distances; ``ratio_vs_naive``. ``embree_only_rays_per_second``: Embree's
-  traversal alone on the same rays (the binding's ceiling), and ``share_of_embree_only`` the share of the cast's
+  rays, checked to give the same distances; ``ratio_vs_naive``. ``plain_cast_rays_per_second``: the same cast done
+  plainly (a robust scene, the rays in the level-5 vertex order, the ``-n`` ray to the full distance: session 4's
+  cast), checked to give the same field, and ``ratio_vs_plain_cast``: what the ray order, the non-robust scene and
+  the closest-hit cut buy. ``embree_only_rays_per_second``: Embree's traversal alone on the cast's rays in its order,
+  both at full length (the binding's ceiling without the cut), and ``share_of_embree_only`` the share of the cast's
   time it takes.
 * ``fill_seconds_per_scan``: the thin-plate fill (eq. 4) at level 5 of the real hole patterns of a few scans with
   one :class:`~pipeline.core.thinplate.ThinPlate` (Laplacian built once, one factorisation per hole pattern);
@@ -98,6 +101,26 @@ def naive_first_hits(origins: np.ndarray, directions: np.ndarray, vertices: np.n
     return best
 
 
+def _timed(call: Any) -> tuple[float, Any]:
+    """Seconds per call (after a warm-up; at least 3 calls and 2 s) and the last answer."""
+    answer = call()
+    repeats, started = 0, time.perf_counter()
+    while repeats < 3 or time.perf_counter() - started < 2.0:
+        answer = call()
+        repeats += 1
+    return (time.perf_counter() - started) / repeats, answer
+
+
+def _plain_cast(caster: Any, origins: np.ndarray, unit: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """The baseline cast: both rays of every sample to the full distance, in the samples' own order."""
+    from pipeline.core.raykernels import nearer_valid_hits
+
+    t_plus, tri_plus = caster.first_hits(origins, unit, t_max=limit)
+    t_minus, tri_minus = caster.first_hits(origins, -unit, t_max=limit)
+    d, _ = nearer_valid_hits(t_plus, tri_plus, t_minus, tri_minus, unit, caster.face_normals, limit, 0.0)
+    return d
+
+
 def bench_rays(asset: Path) -> dict[str, Any]:
     from pipeline.asset import AssetLayout
     from pipeline.core.cage import posed_cage
@@ -122,25 +145,21 @@ def bench_rays(asset: Path) -> dict[str, Any]:
     before = _one_core()
     try:
         started = time.perf_counter()
-        caster = RayCaster(vertices, triangles)
+        caster = RayCaster(vertices, triangles, robust=False)  # as cast_displacements builds it in the stage
         build_seconds = time.perf_counter() - started
-        cast_displacements(origins, normals, None, None, limit, caster=caster)  # warm-up
-        repeats, started = 0, time.perf_counter()
-        while repeats < 3 or time.perf_counter() - started < 2.0:
-            d, _ = cast_displacements(origins, normals, None, None, limit, caster=caster)
-            repeats += 1
-        seconds = (time.perf_counter() - started) / repeats
+        order = sub.tile_order(cage.atlas_level)  # the stage's ray order
+        seconds, (d, _) = _timed(lambda: cast_displacements(origins, normals, None, None, limit, caster=caster,
+                                                             order=order))
         rays = 2 * len(origins)  # along +n and -n
-        # The ceiling: Embree alone (embreex's loop of rtcIntersect1) on the same rays, no re-intersection.
         unit_all = normals / np.linalg.norm(normals, axis=1, keepdims=True)
-        queries = [{"vec_origins": origins.astype(np.float32), "vec_directions": (sign * unit_all).astype(np.float32),
-                    "dists": limit.astype(np.float32)} for sign in (1.0, -1.0)]
-        repeats, started = 0, time.perf_counter()
-        while repeats < 3 or time.perf_counter() - started < 2.0:
-            for query in queries:
-                caster._scene.run(**query, query="INTERSECT", output=1)
-            repeats += 1
-        embree_seconds = (time.perf_counter() - started) / repeats
+        plain_caster = RayCaster(vertices, triangles)
+        plain_seconds, plain = _timed(lambda: _plain_cast(plain_caster, origins, unit_all, limit))
+        # The ceiling: Embree alone (embreex's loop of rtcIntersect1) on the same rays, no re-intersection.
+        queries = [{"vec_origins": origins[order].astype(np.float32),
+                    "vec_directions": (sign * unit_all[order]).astype(np.float32),
+                    "dists": limit[order].astype(np.float32)} for sign in (1.0, -1.0)]
+        embree_seconds, _ = _timed(lambda: [caster._scene.run(**query, query="INTERSECT", output=1)
+                                            for query in queries])
         rng = np.random.default_rng(0)
         pick = rng.choice(len(origins), NAIVE_RAYS, replace=False)
         unit = normals[pick] / np.linalg.norm(normals[pick], axis=1, keepdims=True)
@@ -157,9 +176,14 @@ def bench_rays(asset: Path) -> dict[str, Any]:
     agree = float(np.abs(d[pick][both] - nearer[both]).max()) if both.any() else None
     ours = rays / seconds
     naive = 2 * NAIVE_RAYS / naive_seconds
+    if not np.array_equal(np.isnan(plain), np.isnan(d)) or np.abs(np.nan_to_num(plain - d)).max() > 1e-12:
+        print(f"displace: the plain cast differs at {int((np.isnan(plain) != np.isnan(d)).sum())} of {len(d)} "
+              "samples (edge leaks of the non-robust scene)", file=sys.stderr)
     return {"rays_per_second_per_core": ours, "rays": rays, "scan": scan, "scan_triangles": len(triangles),
             "bvh_build_seconds": build_seconds, "naive_rays_per_second": naive, "naive_rays": 2 * NAIVE_RAYS,
             "ratio_vs_naive": ours / naive, "naive_max_difference_m": agree,
+            "plain_cast_rays_per_second": rays / plain_seconds, "ratio_vs_plain_cast": plain_seconds / seconds,
+            "plain_cast_holes_differ": int((np.isnan(plain) != np.isnan(d)).sum()),
             "embree_only_rays_per_second": rays / embree_seconds, "share_of_embree_only": embree_seconds / seconds}
 
 
@@ -240,8 +264,10 @@ def run(work: Path | None = None, asset: Path | None = None) -> dict[str, Any]:
     asset = Path(asset).resolve()
     rays = bench_rays(asset)
     print(f"displace: {rays['rays_per_second_per_core'] / 1e6:.2f} M rays/s per core, naive numpy "
-          f"{rays['naive_rays_per_second']:.1f} rays/s: ratio {rays['ratio_vs_naive']:.3g}; Embree alone "
-          f"{rays['embree_only_rays_per_second'] / 1e6:.2f} M rays/s ({rays['share_of_embree_only']:.0%} of the cast)",
+          f"{rays['naive_rays_per_second']:.1f} rays/s: ratio {rays['ratio_vs_naive']:.3g}; plain cast "
+          f"{rays['plain_cast_rays_per_second'] / 1e6:.2f} M rays/s: ratio {rays['ratio_vs_plain_cast']:.2f}; "
+          f"Embree alone {rays['embree_only_rays_per_second'] / 1e6:.2f} M rays/s "
+          f"({rays['share_of_embree_only']:.0%} of the cast)",
           file=sys.stderr)
     fill = bench_fill(asset)
     print(f"displace: fill {fill['fill_seconds_per_scan']:.2f} s per scan at level {fill['fill_level']}, rebuilt "

@@ -1290,6 +1290,26 @@ class PosableBody:
         (``blend="paper"``) or the ramps ``a_g`` of the changes (``"delta"``); the body's blend when None."""
         return self._group_weights(self._level_data(level), self.blend if blend is None else blend).copy()
 
+    def example_support(self, blend: str | None = None) -> NDArray[np.bool_]:
+        """``(E, N_A)`` bool per example of :attr:`examples` and atlas-level sample: the displacements the body
+        ever reads from that example's texture, at any pose. An example is read where a group of its data set
+        weighs in (:meth:`blend_weights` ``> 0``), at the mirror sample for a right-side group; in the
+        ``"delta"`` blend the reference everywhere (it is the base). Elsewhere an example's texture holds what
+        the scan saw, but no pose of the body shows it: a torso scan's arms, the right arm of a left-arm scan.
+        """
+        blend = self.blend if blend is None else blend
+        lv = self._geometry(self.data.atlas_level)
+        weights = self._group_weights(lv, blend)
+        support = np.zeros((len(self.examples), len(lv.bind_positions)), dtype=bool)
+        for g, w in zip(self.groups, weights, strict=True):
+            read = np.flatnonzero(w > 0.0)
+            if g.mirrored:
+                read = lv.mirror[read]
+            support[np.ix_(g.examples, read)] = True
+        if blend == "delta" or not self.groups:
+            support[self._ref] = True
+        return support
+
     # -- evaluation --------------------------------------------------------------------------------------
 
     def faces(self, level: int | None = None) -> IntArray:

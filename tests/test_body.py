@@ -591,3 +591,35 @@ def test_body_pictures_are_written(tmp_path, data):
         image.close()
         assert spec.width > 800 and spec.height > 300 and spec.nchannels == 3
         assert np.asarray(pixels).std() > 0.01  # not a blank picture
+
+
+# ----------------------------------------------------------------------------------------------
+# Which samples of each example the body reads
+
+
+@pytest.mark.parametrize("blend", ["delta", "paper"])
+def test_example_support_is_exactly_what_the_body_reads(data: BodyData, blend: str) -> None:
+    # Garbage outside an example's support changes no pose of the body; inside it, the example's own pose moves.
+    from dataclasses import replace
+
+    body = PosableBody(data, blend=blend)
+    support = body.example_support()
+    assert support.shape == (len(body.examples), body.sample_count(ATLAS_LEVEL))
+    ref = body.examples.index(data.reference)
+    if blend == "delta":
+        assert support[ref].all()
+    rng = np.random.default_rng(5)
+    poses = [random_pose(body, rng) for _ in range(4)]
+    for name in ("arm_0", "shoulder_1", "torso_2"):
+        e = body.examples.index(name)
+        assert 0.05 < support[e].mean() < 0.8  # a data set's region (and its mirror), not the whole body
+        before = [body.evaluate(p, ATLAS_LEVEL) for p in [*poses, body.example_pose(name)]]
+        for inside, moved in ((False, False), (True, True)):
+            examples = list(data.examples)
+            ex = examples[[x.scan for x in examples].index(name)]
+            where = support[e] if inside else ~support[e]
+            examples[examples.index(ex)] = replace(ex, displacement=np.where(where, 1.0, ex.displacement))
+            other = PosableBody(replace(data, examples=tuple(examples)), blend=blend)
+            after = [other.evaluate(p, ATLAS_LEVEL) for p in [*poses, other.example_pose(name)]]
+            same = all(np.array_equal(a, b) for a, b in zip(before, after, strict=True))
+            assert same != moved, (name, inside)

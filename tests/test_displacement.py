@@ -8,6 +8,7 @@ import trimesh
 
 from pipeline.core.displacement import DEFAULT_MAX_DISTANCE_FRACTION, cast_displacements, default_max_distance
 from pipeline.core.raycast import RayCaster
+from pipeline.core.raykernels import nearer_valid_hits
 from pipeline.core.subdivision import Subdivision
 
 RADIUS = 0.85  # the cube cage's limit surface lies between radii 0.8395 and 0.8660, so d takes both signs
@@ -71,7 +72,7 @@ def test_sphere_distances_match_analytic(template, sphere) -> None:
 
 def test_caster_reuse_gives_the_same_answer(template, sphere) -> None:
     origins, normals = template
-    caster = RayCaster(*sphere)
+    caster = RayCaster(*sphere, robust=False)  # as cast_displacements builds it
     direct = cast_displacements(origins, normals, *sphere, 0.1)
     reused = cast_displacements(origins, normals, None, None, 0.1, caster=caster)
     np.testing.assert_array_equal(direct[0], reused[0])
@@ -80,6 +81,49 @@ def test_caster_reuse_gives_the_same_answer(template, sphere) -> None:
         cast_displacements(origins, normals, *sphere, 0.1, caster=caster)
     with pytest.raises(ValueError, match="required"):
         cast_displacements(origins, normals, None, None, 0.1)
+
+
+def _plain_cast(caster: RayCaster, origins: np.ndarray, normals: np.ndarray, limit: float) -> np.ndarray:
+    """Both rays of every sample to the full distance, in the samples' order: the cast without its speed-ups."""
+    unit = normals / np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]  # cast_displacements' own rounding
+    lim = np.full(len(origins), limit)
+    plus = caster.first_hits(origins, unit, t_max=lim)
+    minus = caster.first_hits(origins, -unit, t_max=lim)
+    return nearer_valid_hits(*plus, *minus, unit, caster.face_normals, lim, 0.0)[0]
+
+
+def test_ray_order_and_the_closest_hit_cut_leave_the_answer_unchanged(template, sphere) -> None:
+    # An outward-facing inner sphere gives the -n rays of the samples inside the scan a valid hit behind the
+    # +n one, which the cut must not let win, and a random order must give the same field as the tile order.
+    origins, normals = template
+    vertices, triangles = sphere
+    inner = vertices * (0.80 / RADIUS)
+    both = np.concatenate([vertices, inner])
+    tris = np.concatenate([triangles, triangles + len(vertices)])
+    caster = RayCaster(both, tris)
+    plain = _plain_cast(caster, origins, normals, 0.1)
+    sub = cube_subdivision()
+    tiles = sub.tile_order(4)
+    assert np.array_equal(np.sort(tiles), np.arange(len(origins)))  # every sample once
+    assert np.array_equal(tiles[:17], sub.face_grids(4)[0, 0])  # face 0's first row first
+    rng = np.random.default_rng(0)
+    for order in (None, tiles, rng.permutation(len(origins))):
+        d, _ = cast_displacements(origins, normals, None, None, 0.1, caster=caster, order=order)
+        np.testing.assert_array_equal(d, plain)
+    inside = sphere_distance(origins, normals, RADIUS) > 0
+    assert inside.sum() > 100 and (plain[inside] > 0).all()  # the +n hit won where the inner sphere was behind
+    for bad in (tiles[:-1], np.r_[tiles[:-1], tiles[0]], np.r_[tiles[:-1], len(origins)]):
+        with pytest.raises(ValueError, match="permutation"):
+            cast_displacements(origins, normals, None, None, 0.1, caster=caster, order=bad)
+
+
+def test_the_non_robust_caster_finds_the_robust_hits(template, sphere) -> None:
+    origins, normals = template
+    robust = cast_displacements(origins, normals, None, None, 0.1, caster=RayCaster(*sphere))
+    fast = cast_displacements(origins, normals, *sphere, 0.1)
+    # The same holes; where a ray meets an edge the two may pick either triangle of it (1e-18 m apart).
+    np.testing.assert_array_equal(np.isnan(robust[0]), np.isnan(fast[0]))
+    np.testing.assert_allclose(fast[0], robust[0], rtol=0, atol=1e-15)
 
 
 def test_back_facing_hits_are_holes(template, sphere) -> None:

@@ -108,3 +108,19 @@ def test_examples_with_undetermined_poses_are_pooled_apart() -> None:
     assert result["filled_error_all_mm"]["mean"] == pytest.approx(50.5)
     assert result["samples"] == {"measured": 5, "filled": 5}
     assert result["excluded"] == {"guessed": ["l_elbow"]} and set(result["per_scan"]) == {"good", "guessed"}
+
+
+def test_samples_the_body_never_reads_are_pooled_apart() -> None:
+    # A torso scan's arm: 100 mm off where filled, but the body never reads it.
+    errors = np.where(np.arange(10) < 5, 0.002, 0.1)
+    measured = np.arange(10) % 2 == 0
+    read = {"torso": np.arange(10) < 5}
+    parts = (np.where(np.arange(10) < 5, 0, 1), ["chest", "l_hand"])
+    result = summarise({"torso": (errors, measured)}, parts, read=read)
+    assert result["filled_error_mm"]["mean"] == pytest.approx(2.0)
+    assert result["measured_error_mm"]["mean"] == pytest.approx(2.0)
+    assert result["filled_error_all_mm"]["mean"] == pytest.approx(0.4 * 2.0 + 0.6 * 100.0)
+    assert result["samples"] == {"measured": 3, "filled": 2} and result["read_share"] == pytest.approx(0.5)
+    assert result["per_part"]["l_hand"]["read_share"] == 0.0 and result["per_part"]["l_hand"]["filled_mean_mm"] is None
+    assert result["per_part"]["chest"]["filled_error_share"] == pytest.approx(1.0)
+    assert result["per_scan"]["torso"]["filled_mean_mm"] == pytest.approx(result["filled_error_all_mm"]["mean"])

@@ -6,7 +6,7 @@ import numpy as np
 
 from pipeline.core.displacement import cast_displacements
 from pipeline.core.raycast import RayCaster
-from pipeline.core.raykernels import nearer_valid_hits, refined_hits
+from pipeline.core.raykernels import minus_reach, nearer_valid_hits, refined_hits
 
 
 def _sphere(n: int = 40, radius: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
@@ -81,6 +81,24 @@ def test_nearer_valid_hits_equal_the_numpy_selection():
     np.testing.assert_array_equal(tri, tri_ref)
     np.testing.assert_array_equal(d, d_ref)
     assert np.isfinite(d).sum() > n // 4 and (d < 0).any() and (d > 0).any()
+
+
+def test_minus_reach_stops_where_a_valid_plus_hit_already_wins():
+    rng = np.random.default_rng(3)
+    n, t_count = 4000, 50
+    normals = rng.normal(size=(t_count, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    unit = rng.normal(size=(n, 3))
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    limit = rng.uniform(0.01, 0.05, n)
+    tri = rng.integers(-1, t_count, n)
+    t = np.where(tri >= 0, rng.uniform(-1e-7, 0.07, n), np.inf)
+    reach = minus_reach(t, tri, unit, normals, limit, 0.1)
+    facing = np.where(tri >= 0, np.einsum("ij,ij->i", normals[np.maximum(tri, 0)], unit), -np.inf)
+    valid = (tri >= 0) & (np.abs(t) <= limit) & (facing > 0.1)
+    np.testing.assert_array_equal(reach[~valid], limit[~valid])
+    np.testing.assert_allclose(reach[valid], np.minimum(limit, np.abs(t) * (1 + 1e-6) + 1e-6)[valid], rtol=0, atol=0)
+    assert valid.sum() > n // 10 and (reach[valid] < limit[valid]).all()
 
 
 def test_cast_displacements_on_a_sphere_match_the_analytic_distance():

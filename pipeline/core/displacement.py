@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.core.raycast import RayCaster
-from pipeline.core.raykernels import nearer_valid_hits
+from pipeline.core.raykernels import minus_reach, nearer_valid_hits
 from pipeline.core.subdivision import Subdivision
 
 Array = NDArray[np.float64]
@@ -48,6 +48,7 @@ def cast_displacements(
     *,
     min_facing_cosine: float = 0.0,
     caster: RayCaster | None = None,
+    order: ArrayLike | None = None,
 ) -> tuple[Array, NDArray[np.int64]]:
     """Signed distances from template samples to the scan along their normals (§4.1, Fig. 4(a)).
 
@@ -62,7 +63,12 @@ def cast_displacements(
     min_facing_cosine : float in [-1, 1); a hit is valid only where the scan triangle's unit normal dotted
         with the template normal exceeds it (0: the scan must face the same half-space).
     caster : a :class:`~pipeline.core.raycast.RayCaster` of the scan, to reuse its BVH across calls instead
-        of passing the mesh.
+        of passing the mesh. Without one, a non-robust caster is built (``RayCaster(robust=False)``: a ray that
+        slips through a shared edge costs one sample of a field that is hole-filled anyway).
+    order : (N,) int, a permutation of the samples: the order the rays go to Embree in (the answer keeps the
+        samples' order). Rays that start near each other visit the same BVH nodes, so a coherent order runs
+        faster: :meth:`~pipeline.core.subdivision.Subdivision.tile_order` (the atlas's tiles one after another) runs
+        1.6x the level-``L`` vertex order, whose new face and edge points of each level come after all the old ones.
 
     Returns
     -------
@@ -85,15 +91,25 @@ def cast_displacements(
     if caster is None:
         if scan_vertices is None or scan_triangles is None:
             raise ValueError("scan_vertices and scan_triangles are required when no caster is given")
-        caster = RayCaster(scan_vertices, scan_triangles)
+        caster = RayCaster(scan_vertices, scan_triangles, robust=False)
     elif scan_vertices is not None or scan_triangles is not None:
         raise ValueError("give either the scan mesh (scan_vertices, scan_triangles) or a caster, not both")
 
-    length = np.linalg.norm(n, axis=1)
+    length = np.sqrt(np.einsum("ij,ij->i", n, n))
     castable = np.isfinite(length) & (length > 0)
-    unit = np.zeros_like(n)
-    unit[castable] = n[castable] / length[castable, None]
-    rays = np.flatnonzero(castable)
+    if castable.all():  # the usual case: no masked copies
+        unit = n / length[:, None]
+    else:
+        unit = np.zeros_like(n)
+        unit[castable] = n[castable] / length[castable, None]
+    if order is None:
+        rays = np.flatnonzero(castable)
+    else:
+        sequence = np.asarray(order, dtype=np.int64)
+        if (sequence.shape != (len(o),) or (len(o) and (sequence.min() < 0 or sequence.max() >= len(o)))
+                or not (np.bincount(sequence, minlength=len(o)) == 1).all()):
+            raise ValueError(f"order: expected a permutation of the {len(o)} samples")
+        rays = sequence[castable[sequence]]
     d = np.full(len(o), np.nan)
     triangle = np.full(len(o), -1, dtype=np.int64)
     if not len(rays):
@@ -101,12 +117,14 @@ def cast_displacements(
 
     # The samples are not on the scan, so no self-hit offset is needed: a scan passing through a sample
     # gives t ~ 0 in both directions, which is the right answer.
-    if len(rays) == len(o):  # every sample castable (the usual case): no gathered copies
+    if order is None and len(rays) == len(o):  # every sample castable, in order: no gathered copies
         o_rays, unit_rays, limit_rays = np.ascontiguousarray(o), unit, np.ascontiguousarray(limit)
     else:
-        o_rays, unit_rays, limit_rays = o[rays], unit[rays], np.ascontiguousarray(limit[rays])
+        # np.take: a third of the time of fancy indexing for (N, 3) rows.
+        o_rays, unit_rays, limit_rays = np.take(o, rays, axis=0), np.take(unit, rays, axis=0), np.take(limit, rays)
     t_plus, tri_plus = caster.first_hits(o_rays, unit_rays, t_max=limit_rays)
-    t_minus, tri_minus = caster.first_hits(o_rays, -unit_rays, t_max=limit_rays)
+    reach = minus_reach(t_plus, tri_plus, unit_rays, caster.face_normals, limit_rays, min_facing_cosine)
+    t_minus, tri_minus = caster.first_hits(o_rays, -unit_rays, t_max=reach)
     d[rays], triangle[rays] = nearer_valid_hits(t_plus, tri_plus, t_minus, tri_minus, unit_rays, caster.face_normals,
                                                 limit_rays, min_facing_cosine)
     return d, triangle

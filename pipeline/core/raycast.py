@@ -66,12 +66,16 @@ class RayCaster:
     ----------
     vertices : (V, 3) float, metres.
     triangles : (T, 3) int, indices into ``vertices``; the winding defines :attr:`face_normals`.
+    robust : Embree's watertight traversal (``RTC_SCENE_FLAG_ROBUST``): a ray aimed exactly at an edge shared by
+        two triangles cannot slip through between them. The scanner's laser rays need it (a leak there is a
+        spot on the far side of the body); without it traversal runs about 1.3x faster, which suits rays whose
+        rare leak costs one sample of a hole-filled field (displacement casting).
 
     The arrays are copied (float64 and int64), so later changes by the caller do not affect the
     caster. Degenerate (zero-area) triangles are allowed: Embree never reports them.
     """
 
-    def __init__(self, vertices: ArrayLike, triangles: ArrayLike) -> None:
+    def __init__(self, vertices: ArrayLike, triangles: ArrayLike, robust: bool = True) -> None:
         v = np.array(vertices, dtype=np.float64)
         f = np.array(triangles, dtype=np.int64)
         if v.ndim != 2 or v.shape[1] != 3:
@@ -99,9 +103,8 @@ class RayCaster:
         self.face_normals: NDArray[np.float64] = normals
         """(T, 3) float64 unit geometric normals, right-handed in the triangle's winding (zero for
         degenerate triangles)."""
-        # robust=True makes Embree's traversal watertight along shared edges, so a laser ray
-        # aimed exactly at an edge of a closed mesh cannot slip through it.
-        self._scene = rtcore_scene.EmbreeScene(robust=True)
+        self.robust = bool(robust)
+        self._scene = rtcore_scene.EmbreeScene(robust=self.robust)
         self._mesh = mesh_construction.TriangleMesh(self._scene, v.astype(np.float32), f.astype(np.int32))
 
     def _embree(
@@ -119,7 +122,7 @@ class RayCaster:
         if (lo < 0).any() or (hi < lo).any():
             raise ValueError("need 0 <= t_min <= t_max for every ray")
         rays = {
-            "vec_origins": (o + lo[:, None] * d).astype(np.float32),
+            "vec_origins": (o + lo[:, None] * d if lo.any() else o).astype(np.float32),
             "vec_directions": d.astype(np.float32),
             "dists": np.minimum(hi - lo, _EMBREE_FAR).astype(np.float32),
         }

@@ -85,6 +85,33 @@ def _nearer(t_plus, tri_plus, t_minus, tri_minus, unit, normals, limit, min_cos,
                 triangle[i] = f
 
 
+@numba.njit(cache=True, nogil=True)
+def _reach(t_plus, tri_plus, unit, normals, limit, min_cos, slack, reach):  # pragma: no cover - compiled
+    for i in range(t_plus.shape[0]):
+        reach[i] = limit[i]
+        f = tri_plus[i]
+        if f < 0:
+            continue
+        t = abs(t_plus[i])
+        facing = normals[f, 0] * unit[i, 0] + normals[f, 1] * unit[i, 1] + normals[f, 2] * unit[i, 2]
+        if t <= limit[i] and facing > min_cos:
+            reach[i] = min(limit[i], t * (1.0 + slack) + slack)
+
+
+def minus_reach(t_plus: Array, tri_plus: NDArray[np.int64], unit: Array, normals: Array, limit: Array,
+                min_facing_cosine: float) -> Array:
+    """``(N,)`` metres: how far each ``-n`` ray must go once its ``+n`` ray is known (the closest-hit cut).
+
+    Where the ``+n`` hit is valid (:func:`nearer_valid_hits`' rule) a ``-n`` hit beyond it cannot win, so the
+    ``-n`` ray stops there (widened by a relative and absolute ``1e-6``, more than Embree's float32 error, so a
+    near tie is still decided in float64 as before); elsewhere it goes to ``limit``. The answer of
+    :func:`nearer_valid_hits` is unchanged; the ``-n`` traversal is shorter. Arguments as there.
+    """
+    reach = np.empty(len(t_plus))
+    _reach(t_plus, tri_plus, unit, normals, limit, float(min_facing_cosine), 1e-6, reach)
+    return reach
+
+
 def nearer_valid_hits(t_plus: Array, tri_plus: NDArray[np.int64], t_minus: Array, tri_minus: NDArray[np.int64],
                       unit: Array, normals: Array, limit: Array, min_facing_cosine: float
                       ) -> tuple[Array, NDArray[np.int64]]:

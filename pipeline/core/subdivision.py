@@ -648,6 +648,7 @@ class Subdivision:
         self._evaluators: dict[int, _PatchEvaluator] = {}
         self._faces: dict[int, IntArray] = {}
         self._face_grids: dict[int, IntArray] = {}
+        self._tile_orders: dict[int, IntArray] = {}
 
     # -- topology -----------------------------------------------------------------------------------------
 
@@ -726,6 +727,18 @@ class Subdivision:
         if level not in self._face_grids:
             self._face_grids[level] = _frozen(self._grids(0, level))
         return self._face_grids[level]
+
+    def tile_order(self, level: int) -> IntArray:
+        """(N_L,) int64: every level-``L`` vertex once, tile after tile (control face after control face, row
+        after row within a face's :meth:`face_grids`), each at its first appearance. A spatially coherent order
+        of the samples, in which rays cast from them traverse a BVH faster. Read-only (shared with later calls).
+        """
+        level = self._check_level(level)
+        if level not in self._tile_orders:
+            flat = self.face_grids(level).ravel()
+            _, first = np.unique(flat, return_index=True)
+            self._tile_orders[level] = _frozen(flat[np.sort(first)])
+        return self._tile_orders[level]
 
     # -- operators ----------------------------------------------------------------------------------------
 

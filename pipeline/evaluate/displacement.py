@@ -5,7 +5,8 @@ scan's solved frames (:func:`pipeline.stages.displace.example_samples`; the atla
 samples), displaced along the limit normals, and each displaced sample's distance to the true surface of the scan
 (``truth/scans/<scan>.npz`` ``surface`` with the triangles of ``truth/subject.npz``) is measured
 (:func:`pipeline.core.closest.distance_to_mesh`). Samples with coverage 1 are *measured* (the ray hit the scan),
-the others *filled* (the thin plate of eq. 4).
+the others *filled* (the thin plate of eq. 4). The headline figures are over what the posable body reads
+(:func:`section`); ``*_all_mm`` over everything.
 """
 
 from __future__ import annotations
@@ -68,18 +69,27 @@ def sample_parts(faces: NDArray[np.int64], point_names: Sequence[str], grids: ND
 
 def summarise(per_example: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_]]],
               parts: tuple[NDArray[np.int64], list[str]] | None = None,
-              excluded: dict[str, tuple[str, ...]] | None = None) -> dict[str, Any]:
+              excluded: dict[str, tuple[str, ...]] | None = None,
+              read: dict[str, NDArray[np.bool_]] | None = None) -> dict[str, Any]:
     """The section's figures from each example's ``(errors (N,) metres, measured (N,) bool)`` (see :func:`section`);
-    with ``parts`` (:func:`sample_parts`), also ``per_part``. The pooled figures leave out the ``excluded`` examples
-    (``scan -> joints`` whose pose the solve could not determine); ``*_all_mm`` pool every example."""
+    with ``parts`` (:func:`sample_parts`), also ``per_part``. The pooled figures and ``per_part`` leave out the
+    ``excluded`` examples (``scan -> joints`` whose pose the solve could not determine) and, where ``read`` gives an
+    example's ``(N,) bool`` samples that the body reads (:meth:`pipeline.body.PosableBody.example_support`), the
+    samples outside them; ``*_all_mm`` pool every sample of every example; ``per_scan`` is over whole examples."""
     excluded = excluded or {}
+    read = read or {}
     coverage = {name: float(m.mean()) for name, (_, m) in per_example.items()}
     used = {name: em for name, em in per_example.items() if name not in excluded}
+    everywhere = {name: np.ones(len(m), dtype=bool) for name, (_, m) in per_example.items()}
+    kept = {name: read.get(name, everywhere[name]) for name in per_example}
 
-    def pooled(examples: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_]]], want: bool) -> NDArray[np.float64]:
-        return np.concatenate([e[m == want] for e, m in examples.values()]) if examples else np.zeros(0)
+    def pooled(examples: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_]]], want: bool,
+               where: dict[str, NDArray[np.bool_]]) -> NDArray[np.float64]:
+        if not examples:
+            return np.zeros(0)
+        return np.concatenate([e[(m == want) & where[name]] for name, (e, m) in examples.items()])
 
-    measured, filled = pooled(used, True), pooled(used, False)
+    measured, filled = pooled(used, True, kept), pooled(used, False, kept)
     per_scan = {}
     for name, (e, m) in per_example.items():
         ms, fs = _stats(e[m]), _stats(e[~m])
@@ -92,20 +102,23 @@ def summarise(per_example: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_
         part, names = parts
         errors = np.stack([e for e, _ in used.values()])
         seen = np.stack([m for _, m in used.values()])
-        total_filled = float(errors[~seen].sum()) or 1.0
+        inside = np.stack([kept[name] for name in used])
+        total_filled = float(errors[~seen & inside].sum()) or 1.0
         for k, name in enumerate(names):
-            e, m = errors[:, part == k], seen[:, part == k]
-            out_parts[name] = {"coverage": float(m.mean()), "measured_mean_mm": _stats(e[m])["mean"],
-                               "filled_mean_mm": _stats(e[~m])["mean"],
-                               "filled_error_share": float(e[~m].sum()) / total_filled}
+            e, m, r = errors[:, part == k], seen[:, part == k], inside[:, part == k]
+            out_parts[name] = {"coverage": float(m.mean()), "read_share": float(r.mean()),
+                               "measured_mean_mm": _stats(e[m & r])["mean"],
+                               "filled_mean_mm": _stats(e[~m & r])["mean"],
+                               "filled_error_share": float(e[~m & r].sum()) / total_filled}
     return {
         "coverage": {"mean": float(np.mean(values)) if values else None,
                      "min": float(np.min(values)) if values else None},
         "measured_error_mm": _stats(measured),
         "filled_error_mm": _stats(filled),
         "samples": {"measured": len(measured), "filled": len(filled)},
-        "measured_error_all_mm": _stats(pooled(per_example, True)),
-        "filled_error_all_mm": _stats(pooled(per_example, False)),
+        "measured_error_all_mm": _stats(pooled(per_example, True, everywhere)),
+        "filled_error_all_mm": _stats(pooled(per_example, False, everywhere)),
+        "read_share": float(np.mean(np.concatenate([kept[name] for name in used]))) if used else None,
         "excluded": {name: list(joints) for name, joints in excluded.items() if name in per_example},
         "per_scan": per_scan,
         **({"per_part": out_parts} if parts is not None else {}),
@@ -127,9 +140,14 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     pose the solve could not determine on its own data set's joints (too few markers seen,
     :func:`pipeline.body.undetermined_examples`) is listed in ``excluded`` (``scan -> joints``) and left out of
     them, as the body leaves it out of its data set; its displacement there was cast from a guessed pose.
-    ``measured_error_all_mm`` and ``filled_error_all_mm`` pool every example; ``per_scan`` lists every example.
+    They are also over the samples the body reads from each example (``read_share`` of them;
+    :meth:`~pipeline.body.PosableBody.example_support`): a torso scan's arms and a left-arm scan's right arm
+    are displaced and stored like the rest but no pose of the body shows them (eq. 6 blends each data set over
+    its own region, and the right side reads the left's mirror), so their error cannot reach the model.
+    ``measured_error_all_mm`` and ``filled_error_all_mm`` pool every sample of every example; ``per_scan`` lists
+    every example, whole. ``per_part`` adds ``read_share``, the share of the part's samples read.
     """
-    from pipeline.body import underdetermined_pairs, undetermined_examples
+    from pipeline.body import PosableBody, underdetermined_pairs, undetermined_examples
     from pipeline.stages.displace import cage_subdivision, example_samples
     from pipeline.usd.cage import read_cage
     from pipeline.usd.skeleton import read_skeleton
@@ -149,8 +167,10 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
                                      underdetermined_pairs(rig["report"].get("underdetermined", ())))
     if level is None:
         return summarise(per_example, excluded=excluded)
+    body = PosableBody.load(layout.root)
+    read = dict(zip(body.examples, body.example_support(), strict=True))
     grids = cage_subdivision(cage.faces, len(cage.points)).face_grids(level)
-    return summarise(per_example, sample_parts(cage.faces, cage.point_names, grids), excluded)
+    return summarise(per_example, sample_parts(cage.faces, cage.point_names, grids), excluded, read)
 
 
 def _mm(value: float | None) -> str:
@@ -158,10 +178,13 @@ def _mm(value: float | None) -> str:
 
 
 def rows(s: dict[str, Any]) -> list[tuple[str, str]]:
+    everything = s.get("filled_error_all_mm", {})
     return [("displacement coverage mean / min", f"{s['coverage']['mean']:.3f} / {s['coverage']['min']:.3f}"),
             ("displaced surface error, measured, mean / p95 (mm)",
              f"{_mm(s['measured_error_mm']['mean'])} / {_mm(s['measured_error_mm']['p95'])}"),
             ("displaced surface error, filled, mean / p95 (mm)",
              f"{_mm(s['filled_error_mm']['mean'])} / {_mm(s['filled_error_mm']['p95'])}"),
-            ("examples left out (pose undetermined); filled mean with them (mm)",
-             f"{len(s.get('excluded', {}))}; {_mm(s.get('filled_error_all_mm', {}).get('mean'))}")]
+            ("samples the body reads (share)", "-" if s.get("read_share") is None else f"{s['read_share']:.3f}"),
+            ("filled, every sample of every example, mean / p95 (mm)",
+             f"{_mm(everything.get('mean'))} / {_mm(everything.get('p95'))}"),
+            ("examples left out (pose undetermined)", f"{len(s.get('excluded', {}))}")]

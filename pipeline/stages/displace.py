@@ -132,7 +132,8 @@ def displace_scan(job: DisplaceJob) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     positions, normals, _ = subdivision.limit(posed, cfg.level)
     vertices, triangles, _, _ = read_scan_layer(job.scan_layer)
     limit = default_max_distance(subdivision, posed, cfg.level, cfg.max_distance_fraction)
-    d, _ = cast_displacements(positions, normals, vertices, triangles, limit, min_facing_cosine=cfg.min_facing_cosine)
+    d, _ = cast_displacements(positions, normals, vertices, triangles, limit, min_facing_cosine=cfg.min_facing_cosine,
+                              order=subdivision.tile_order(cfg.level))
     measured = np.isfinite(d)
     if not measured.any():
         return np.zeros_like(d), measured, positions, normals
