@@ -564,11 +564,15 @@ def _displacement(ctx: _Context) -> str:
                        numeric=numeric))
     per_part = truth.get("per_part", {})
     if per_part:
-        parts.append(table(("part", "coverage", "measured error mean (mm)", "filled error mean (mm)",
-                            "share of the filled error"),
-                           [(p, f"{100 * v['coverage']:.1f} %", _num(v["measured_mean_mm"]), _num(v["filled_mean_mm"]),
-                             f"{100 * v['filled_error_share']:.1f} %") for p, v in per_part.items()],
-                           "per part of the body (pooled over the examples)"))
+        def read(v: dict[str, Any]) -> str:
+            return "-" if v.get("read_share") is None else f"{100 * v['read_share']:.1f} %"
+
+        parts.append(table(("part", "coverage", "read by the body", "measured error mean (mm)",
+                            "filled error mean (mm)", "share of the filled error"),
+                           [(p, f"{100 * v['coverage']:.1f} %", read(v), _num(v["measured_mean_mm"]),
+                             _num(v["filled_mean_mm"]), f"{100 * v['filled_error_share']:.1f} %")
+                            for p, v in per_part.items()],
+                           "per part of the body (pooled over the examples; the errors where the body reads them)"))
     return "".join(parts)
 
 

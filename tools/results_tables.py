@@ -57,11 +57,12 @@ def figure_rows(m: dict[str, Any]) -> dict[str, str]:
                                                f"({_f(_get(s, 'floor.heldout_ik_rms_mm'))})",
         "solve seconds (LM, in the stage)": _f(s.get("seconds"), 1),
         "displacement coverage mean / min": f"{_f(_get(d, 'coverage.mean'), 3)} / {_f(_get(d, 'coverage.min'), 3)}",
-        "displaced vs truth, measured, mean / p95 (mm)": f"{_f(_get(d, 'measured_error_mm.mean'))} / "
-                                                         f"{_f(_get(d, 'measured_error_mm.p95'))}",
-        "displaced vs truth, filled, mean / p95 (mm)": f"{_f(_get(d, 'filled_error_mm.mean'))} / "
-                                                       f"{_f(_get(d, 'filled_error_mm.p95'))}",
-        "examples left out (pose undetermined); filled mean with them (mm)":
+        "displaced vs truth where the body reads, measured, mean / p95 (mm)":
+            f"{_f(_get(d, 'measured_error_mm.mean'))} / {_f(_get(d, 'measured_error_mm.p95'))}",
+        "displaced vs truth where the body reads, filled, mean / p95 (mm)":
+            f"{_f(_get(d, 'filled_error_mm.mean'))} / {_f(_get(d, 'filled_error_mm.p95'))}",
+        "samples the body reads (share)": _f(d.get("read_share"), 3),
+        "examples left out (pose undetermined); filled mean, every sample of every example (mm)":
             f"{len(d.get('excluded', {}))}; {_f(_get(d, 'filled_error_all_mm.mean'))}",
         "held-out poses; IK marker RMS (mm)": f"{i.get('poses')}; {_f(i.get('ik_rms_mm'))}",
     }
@@ -109,9 +110,11 @@ def speeds_table(r: dict[str, Any]) -> str:
          f"{_f(g('posespace_weights.ratio_vs_naive_loop'), 1)}x"),
         ("displacement rays (Embree + float64 re-intersection), one core",
          f"{_f(g('displace.rays_per_second_per_core') / 1e6)} M rays/s",
-         f"Embree alone {_f(g('displace.embree_only_rays_per_second') / 1e6)} M rays/s; naive numpy "
+         f"plain cast {_f(g('displace.plain_cast_rays_per_second') / 1e6)} M rays/s; Embree alone "
+         f"{_f(g('displace.embree_only_rays_per_second') / 1e6)} M rays/s; naive numpy "
          f"{_f(g('displace.naive_rays_per_second'), 0)} rays/s",
-         f"{_f(g('displace.share_of_embree_only'))} of Embree; {g('displace.ratio_vs_naive'):.2g}x naive"),
+         f"{_f(g('displace.ratio_vs_plain_cast'))}x plain; {_f(g('displace.share_of_embree_only'))} of Embree; "
+         f"{g('displace.ratio_vs_naive'):.2g}x naive"),
         ("thin-plate fill, level 5, per scan", f"{_f(g('displace.fill_seconds_per_scan'), 3)} s",
          f"refactorised per scan {_f(g('displace.fill_seconds_per_scan_rebuilt'), 3)} s",
          f"{_f(g('displace.fill_ratio_vs_rebuilt'))}x"),
