@@ -54,8 +54,9 @@ def _gauge_fixed(model: kin.KinematicModel, glob: np.ndarray) -> np.ndarray:
 
 
 def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder",) * 4 + ("torso",) * 3,
-           noise: float = 0.0, scale: float = 1.0) -> Truth:
-    """``scale``: the true bone translations are the template's times this (plus 1 cm noise)."""
+           noise: float = 0.0, scale: float = 1.0, still: tuple[str, ...] = ()) -> Truth:
+    """``scale``: the true bone translations are the template's times this (plus 1 cm noise); ``still``: joints
+    that turn in no scan."""
     spec = load_skeleton()
     model = kin.kinematic_model(spec)
     rng = np.random.default_rng(seed)
@@ -76,7 +77,7 @@ def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder"
             rotations[s, 0] = quat_from_axis_angle(rng.normal(size=3), rng.uniform(-0.3, 0.3))
         locked = spec.locked(dataset)
         for j, name in enumerate(model.names):
-            if s == 0 or name in locked or model.kinds[j] not in ("quaternion", "axis"):
+            if s == 0 or name in locked or name in still or model.kinds[j] not in ("quaternion", "axis"):
                 continue
             if model.kinds[j] == "quaternion":
                 rotations[s, j] = quat_from_axis_angle(rng.normal(size=3), rng.uniform(-0.6, 0.6))
@@ -193,6 +194,28 @@ def test_a_far_template_does_not_bias_the_bones(spec):
     assert held.converged and free.converged
     assert error(held) > 0.005  # the template's pull, with the prior at the template
     assert error(free) < 5e-5 and free.rms < 1e-6
+
+
+def test_the_prior_holds_only_what_the_markers_leave_open(spec):
+    """A clavicle that turns in no scan leaves its centre anywhere along the arm's chain: the clavicle's and the
+    shoulder's translations trade against each other and only their sum (where the shoulder turns) is decided.
+    On a subject 10 % larger than the template the prior must hold only the split at the template's, and let the
+    markers place the shoulder: holding each translation where it cannot be decided alone would hold both."""
+    big = _truth(seed=4, scale=1.1, still=("l_clavicle",))
+    model = big.model
+    clavicle, shoulder = model.index("l_clavicle"), model.index("l_shoulder")
+
+    def chain(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return t[clavicle] + t[shoulder], t[clavicle] - t[shoulder]
+
+    result = solve(spec, big.observations)
+    assert result.converged and result.rms < 1e-5
+    true_sum, _ = chain(big.kinematics.bone_translations)
+    solved_sum, solved_split = chain(result.kinematics.bone_translations)
+    _, template_split = chain(model.default_translations)
+    np.testing.assert_allclose(solved_sum, true_sum, atol=1e-4)  # the shoulder centre, where the markers put it
+    np.testing.assert_allclose(solved_split, template_split, atol=2e-3)  # the rest, the template's
+    assert np.abs(true_sum - chain(model.default_translations)[0]).max() > 0.01  # the template alone is far off
 
 
 def test_both_methods_reach_the_same_minimum(spec):

@@ -140,7 +140,7 @@ def test_markers_sit_on_skin_their_joint_carries(morph):
     y_min, _ = scanned_height_range(subject)
     radius = PRESETS["quick"].dot_radius
     placement = place_markers(subject.rest_points, subject.triangles, subject.weights, subject.bone_names,
-                              y_min + 0.02, radius, np.random.default_rng(0))
+                              y_min + 0.02, radius, np.random.default_rng(0), mirror=subject.mirror)
     weights = subject.weights.toarray()
     corners = subject.triangles[placement.triangle]
     at = np.einsum("mk,mkb->mb", placement.barycentric, weights[corners])  # skin weights at each marker
@@ -160,6 +160,15 @@ def test_markers_sit_on_skin_their_joint_carries(morph):
     positions = placement.positions(subject.rest_points, subject.triangles)
     gaps = np.linalg.norm(positions[:, None] - positions[None], axis=2) + np.eye(len(positions))
     assert gaps.min() >= 0.75 * 4 * radius - 1e-9
+    # The midline's segments carry mirror pairs: odd labels on the left, each even one its mirror image.
+    for r in ARM_SHOULDER_REGIONS + TORSO_REGIONS:
+        mine = np.flatnonzero((joints == r.joint) & (prefixes == r.prefix))
+        if not r.paired:
+            continue
+        left, right = positions[mine[0::2]], positions[mine[1::2]]
+        assert (left[:, 0] > 0).all(), r.prefix
+        np.testing.assert_allclose(right, left * np.array([-1.0, 1.0, 1.0]), atol=1e-9)
+    assert {r.prefix for r in TORSO_REGIONS + ARM_SHOULDER_REGIONS if r.paired} == {"PELV", "WAIS", "ABDO", "CHST"}
 
 
 def test_the_reference_scan_sees_the_markers(session):

@@ -22,12 +22,13 @@ over the per-scan poses ``q``, the global kinematics ``k`` and the local marker 
    template's: with the reference scan's ``m`` and rough initial poses it would otherwise turn an
    axis to stand in for another (the wrist hinge taking the forearm's twist, measured on the
    virtual session: a minimum with 7 mm residual in the arm scans instead of 3.5 mm);
-4. the weak bone prior (below) is re-centred on the solution and loosened, round by round, for
-   the bone translations the markers pin to within :data:`PRIOR_SPREAD` (a standard error, judged
-   jointly, :func:`_marker_decided`), so the template's bone lengths decide only where the markers
-   cannot, not where they merely decide weakly (docs/solve-accuracy.md: the shoulder centre sits
-   in a valley so flat that the template pulled it 8 mm off on exact rigid markers); bones the
-   markers leave centimetres uncertain (one arm scan) stay at the template;
+4. the weak bone prior (below) is re-centred on the solution and loosened, round by round, along
+   the combinations of bone translations the markers pin to within :data:`PRIOR_SPREAD` (the
+   eigen-directions of their curvature, each with its standard error, :func:`_prior_directions`), so
+   the template's bone lengths decide only where the markers cannot, not where they merely decide
+   weakly (docs/solve-accuracy.md: the shoulder centre sits in a valley so flat that the template
+   pulled it 8 mm off on exact rigid markers); what the markers leave centimetres uncertain (one arm
+   scan; how the shoulder's offset splits between the clavicle and the shoulder) stays at the template;
 5. DOFs are scaled (the second trick): metres by 1 m and radians by pi, so all range over about
    [-1, 1], then by the number of transforms each moves (per-scan DOFs) or that number times the
    number of scans (global DOFs).
@@ -74,10 +75,10 @@ PRIOR_FLOOR = 0.01
 """The bone prior's weight never drops below this share of ``bone_prior`` in the re-centred rounds
 (:func:`solve`)."""
 PRIOR_SPREAD = 0.01
-"""Metres: a bone translation's prior is loosened only where the markers leave it at most this
-uncertain (a standard error, :func:`_marker_decided`); the others stay at the template, full weight.
-Measured: the quick virtual session's arm and shoulder bones have spreads of 2-9 mm, a session with
-a single arm scan centimetres to decimetres once its bones are judged jointly."""
+"""Metres: the bone prior is loosened only along combinations of bone translations the markers leave at
+most this uncertain (a standard error, :func:`_prior_directions`); along the others it stays at the
+template, full weight. Measured: the quick virtual session's arm and shoulder bones have spreads of 2-9 mm,
+a session with a single arm scan centimetres to decimetres."""
 
 
 @dataclass(frozen=True)
@@ -221,8 +222,8 @@ class _Problem:
     local_scale: float
     robust: str | None
     robust_scale: float
-    prior_centre: Array  # (K,) the template's global parameters
-    prior_weight: Array  # (K,) per metre of bone translation; 0 for axes
+    prior_centre: Array  # (K,) where the bone prior pulls (the template's global parameters at first)
+    prior_rows: Array  # (R, K) per metre: the bone prior's residual is prior_rows @ (glob - prior_centre)
     scan_groups: tuple[NDArray[np.int64], ...]  # scans that see the same markers (a data set's)
 
 
@@ -267,8 +268,8 @@ def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
     weight = np.where(problem.active, weight, 0.0)
     if problem.solve_globals:
         gauge, gauge_jac = kin.gauge_residuals(problem.model, params.glob)
-        side = np.concatenate([gauge, problem.prior_weight * (params.glob - problem.prior_centre)])
-        side_jac = np.vstack([gauge_jac, np.diag(problem.prior_weight)])
+        side = np.concatenate([gauge, problem.prior_rows @ (params.glob - problem.prior_centre)])
+        side_jac = np.vstack([gauge_jac, problem.prior_rows])
     else:
         side, side_jac = np.zeros(0), np.zeros((0, problem.model.global_size))
     cost = 0.5 * f2 * float(np.sum(np.where(problem.active, rho, 0.0))) + 0.5 * float(side @ side)
@@ -431,7 +432,7 @@ def _marker_curvature(problem: _Problem, params: Params) -> tuple[Array, float]:
     Every scan's pose and every free local marker is eliminated, so a direction the poses or the
     markers' local positions can absorb has no curvature: the markers do not decide it.
     """
-    data = replace(problem, prior_weight=np.zeros_like(problem.prior_weight))
+    data = replace(problem, prior_rows=np.zeros((0, problem.model.global_size)))
     terms = _terms(data, params, jacobian=True)
     normal = _normal_equations(data, terms)
     k_count = problem.model.global_size
@@ -446,32 +447,33 @@ def _marker_curvature(problem: _Problem, params: Params) -> tuple[Array, float]:
     return h, sigma
 
 
-def _marker_decided(problem: _Problem, params: Params, full: Array, loose: Array, limit: float) -> NDArray[np.bool_]:
-    """(K,) bool: the bone translation DOFs the markers pin to within ``limit`` metres, jointly.
+def _prior_directions(problem: _Problem, params: Params, translation: NDArray[np.bool_], limit: float
+                      ) -> tuple[Array, NDArray[np.bool_]]:
+    """``(V (K, T), decided (T,))``: orthonormal combinations of the ``T`` bone translation DOFs (columns of
+    ``V``, unit in metres) and whether the markers pin each to within ``limit`` metres.
 
-    A DOF's spread is the standard error the markers leave it, the residual's RMS over the square
-    root of the precision they add to it (``1 / [(H + P)^-1]_ii - P_ii``, ``H`` from
-    :func:`_marker_curvature`) with the other DOFs under their priors. The set is judged jointly:
-    starting from every DOF with a prior, those whose spread exceeds ``limit`` when the set's
-    priors are at their ``loose`` weight (``(K,)`` per metre; the rest at ``full``) leave it, until
-    none does; so two bones that trade against each other are not loosened together. Exact markers
-    give zero spread wherever they decide at all; a session with one arm scan leaves most of the
-    arm's bones centimetres uncertain.
+    The marker term's curvature (:func:`_marker_curvature`, poses and local markers eliminated) is reduced to
+    the translations by eliminating the axes too (they have no prior), and split into its eigen-directions:
+    direction ``v`` with curvature ``lambda`` per square metre has the standard error ``sigma / sqrt(lambda)``
+    (``sigma`` the residual's RMS per coordinate). The directions are independent, so each is judged on its
+    own: two bones that trade against each other (the clavicle's and the shoulder's lateral offsets, whose sum
+    the arm's rotation fixes) are decided in their sum and undecided in their difference. Exact markers leave
+    no spread wherever they decide at all; a session with one arm scan leaves most of the arm centimetres
+    uncertain.
     """
     h, sigma = _marker_curvature(problem, params)
     scale = problem.global_scale
-    chosen = full > 0.0
-    while chosen.any():
-        prior = (np.where(chosen, loose, full) * scale) ** 2
-        inverse = np.linalg.pinv(h + np.diag(prior), hermitian=True)
-        gained = np.maximum(1.0 / np.maximum(np.diag(inverse), 1e-300) - prior, 0.0)
-        with np.errstate(divide="ignore"):
-            spread = np.where(gained > 0.0, sigma * scale / np.sqrt(np.where(gained > 0.0, gained, 1.0)), np.inf)
-        kept = chosen & (spread <= limit)
-        if np.array_equal(kept, chosen):
-            break
-        chosen = kept
-    return chosen
+    h = h / np.outer(scale, scale)  # per metre (or per radian of an axis' coordinates)
+    t, a = np.flatnonzero(translation), np.flatnonzero(~translation)
+    h_t = h[np.ix_(t, t)]
+    if len(a):
+        h_t = h_t - h[np.ix_(t, a)] @ np.linalg.pinv(h[np.ix_(a, a)], hermitian=True) @ h[np.ix_(a, t)]
+    curvature, vectors = np.linalg.eigh(0.5 * (h_t + h_t.T))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        spread = np.where(curvature > 0.0, sigma / np.sqrt(np.where(curvature > 0.0, curvature, 1.0)), np.inf)
+    basis = np.zeros((problem.model.global_size, len(t)))
+    basis[t] = vectors
+    return basis, spread <= limit
 
 
 def _split_shared(problem: _Problem, d_shared: Array) -> tuple[Array, Array]:
@@ -765,8 +767,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     toward the template that only decides where the markers cannot (0 is eq. 3 exactly). With
     skin markers some joint centres sit in flat valleys of eq. 3: on the virtual paper session the
     clavicle's centre drifts 0.4 m for 0.6 % of the cost without it. Then ``prior_rounds`` times
-    the prior of the bone translations the markers decide (:func:`_marker_decided`) is re-centred
-    on the solution and its weight multiplied by ``prior_decay`` (never below
+    the prior along the combinations of bone translations the markers decide (:func:`_prior_directions`)
+    is re-centred on the solution and its weight multiplied by ``prior_decay`` (never below
     :data:`PRIOR_FLOOR` times ``bone_prior``), and the solve resumed, until no bone
     translation moves more than ``prior_tolerance`` metres in a round: the template's lengths
     steer the first solve out of a far start, the markers decide the answer (0 rounds: the
@@ -846,7 +848,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     problem = _Problem(model, marker_joint, observed, seen & in_ref[None], pose_free, np.zeros(m_count, dtype=bool),
                        True, pose_scale, np.where(is_translation, global_scale, 0.0), local_scale,
                        robust, robust_scale, glob.copy(),
-                       np.where(is_translation, bone_prior, 0.0),
+                       np.diag(np.where(is_translation, bone_prior, 0.0))[is_translation],
                        tuple(np.flatnonzero(np.array(obs.datasets) == d) for d in dict.fromkeys(obs.datasets)))
     # The first solve only has to bring the poses near the valley; its slow tail (a flat valley
     # while m is held) is cut at a relative decrease of 1e-8 per iteration.
@@ -861,24 +863,26 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         params = replace(params, local=local)
     problem = replace(problem, active=seen, marker_free=np.ones(m_count, dtype=bool), global_scale=global_scale)
     params, it2, ok2 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
-    # Loosen the prior only where the markers decide (re-judged each round: as the loosened bones
-    # settle the misfit drops and more bones may qualify); elsewhere it stays at the template.
-    full = np.where(is_translation, bone_prior, 0.0)
-    loosen = np.zeros(model.global_size, dtype=bool)
-    for k in range(prior_rounds if bone_prior > 0.0 else 0):
+    # Loosen the prior only along the combinations of bone translations the markers decide (re-judged each
+    # round: as the loosened bones settle the misfit drops and more may qualify); along the others it stays
+    # at the template, at full weight.
+    decided_before = -1
+    for k in range(prior_rounds if bone_prior > 0.0 and is_translation.any() else 0):
         before = params.glob.copy()
-        chosen = _marker_decided(problem, params, full, full * PRIOR_FLOOR, PRIOR_SPREAD)
-        if not chosen.any():
+        basis, decided = _prior_directions(problem, params, is_translation, PRIOR_SPREAD)
+        if not decided.any():
             break
-        weight = bone_prior * max(prior_decay ** (k + 1), PRIOR_FLOOR)
-        problem = replace(problem, prior_centre=np.where(chosen, before, glob),
-                          prior_weight=np.where(chosen, weight, full))
+        weight = np.where(decided, bone_prior * max(prior_decay ** (k + 1), PRIOR_FLOOR), bone_prior)
+        # Each direction's centre: the solution's coordinate where the markers decide, the template's elsewhere.
+        target = np.where(decided, basis.T @ before, basis.T @ glob)
+        centre = np.where(is_translation, basis @ target, glob)
+        problem = replace(problem, prior_centre=centre, prior_rows=weight[:, None] * basis.T)
         params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
         it2, ok2 = it2 + it3, ok2 and ok3
         moved = np.max(np.abs(np.where(is_translation, params.glob - before, 0.0)), initial=0.0)
-        if moved < prior_tolerance and np.array_equal(chosen, loosen):
+        if moved < prior_tolerance and int(decided.sum()) == decided_before:
             break
-        loosen = chosen
+        decided_before = int(decided.sum())
 
     # Report.
     final = _terms(problem, params, jacobian=False)

@@ -14,6 +14,9 @@ in ``docs/solve-accuracy.md``): MakeHuman's skin over the clavicle and acromion 
 arm by 20-40 %, so markers there, treated as riding the clavicle, drag the solved shoulder centre
 about 10 mm toward the neck. No skin of the rig is carried more than half by the clavicle, so the
 girdle gets a few markers where the arm's share is smallest, and the chest the markers it gives up.
+The torso's and the chest's markers go in mirror pairs (:attr:`Region.paired`), as a studio paints the trunk: they pin
+the skeleton's midline, and an unpaired layout let the skin's slide shift it by up to 5 mm, twice that in the
+shoulder width (docs/solve-accuracy.md, session 5).
 """
 
 from __future__ import annotations
@@ -32,7 +35,10 @@ class Region:
     (``dominant``) more on ``bones`` than any other joint's region has there, and a surface
     normal whose cosine with the region's thinnest axis is at most ``max_flat_cos`` in magnitude
     (below 1: the edges of a flat segment, such as the sides of the hand, which the scanner's
-    horizontal heads see while the arms are out with the palms down)."""
+    horizontal heads see while the arms are out with the palms down); ``paired``: placed in mirror pairs, half
+    on the left (``x > 0``) and each one's mirror image on the right, as a studio places markers on the
+    midline's segments (the torso's markers pin where the skeleton's midline lies, and one-sided skin slide
+    shifts it: measured in docs/solve-accuracy.md)."""
 
     joint: str
     bones: tuple[str, ...]
@@ -43,6 +49,7 @@ class Region:
     max_other: float = 1.0
     dominant: bool = True
     max_flat_cos: float = 1.0
+    paired: bool = False
 
 
 HAND = ("wrist.L", "metacarpal1.L", "metacarpal2.L", "metacarpal3.L", "metacarpal4.L")
@@ -55,12 +62,13 @@ ARM_SHOULDER_REGIONS = (
     Region("l_shoulder", UPPER_ARM, "LUPA", 12, min_share=0.9),
     Region("l_clavicle", ("clavicle.L", "shoulder01.L"), "LCLV", 4, min_share=0.25,
            other=UPPER_ARM + FOREARM, max_other=0.1, dominant=False),
-    Region("abdomen", ("spine01", "spine02"), "CHST", 12, min_share=0.5, other=UPPER_ARM, max_other=0.1),
+    Region("abdomen", ("spine01", "spine02"), "CHST", 12, min_share=0.5, other=UPPER_ARM, max_other=0.1,
+           paired=True),
 )
 TORSO_REGIONS = (
-    Region("base", ("spine05", "root", "pelvis.L", "pelvis.R"), "PELV", 24),
-    Region("waist", ("spine04", "spine03"), "WAIS", 33),
-    Region("abdomen", ("spine02", "spine01", "breast.L", "breast.R"), "ABDO", 33),
+    Region("base", ("spine05", "root", "pelvis.L", "pelvis.R"), "PELV", 24, paired=True),
+    Region("waist", ("spine04", "spine03"), "WAIS", 34, paired=True),
+    Region("abdomen", ("spine02", "spine01", "breast.L", "breast.R"), "ABDO", 32, paired=True),
 )
 
 MARKER_COLOURS = {
@@ -107,24 +115,40 @@ class MarkerPlacement:
         from pipeline.cage import mirror_joint
         from pipeline.skeleton import twin_label
 
-        by_corners = {tuple(sorted(t)): i for i, t in enumerate(np.asarray(triangles).tolist())}
+        twin_triangle, corner = mirror_triangles(triangles, mirror)
         rows = []
         for m, (label, joint) in enumerate(zip(self.labels, self.joints, strict=True)):
             twin = twin_label(label)
             if twin is None or not joint.startswith("l_") or twin in self.labels:
                 continue
-            corners = mirror[triangles[self.triangle[m]]]
-            t = by_corners.get(tuple(sorted(corners.tolist())))
-            if t is None:
+            t = int(twin_triangle[self.triangle[m]])
+            if t < 0:
                 raise ValueError(f"marker {label}: its triangle has no mirror image in the subject's triangulation")
-            # The twin triangle lists the mirrored corners in its own order; carry each weight to its corner.
-            weight = dict(zip(corners.tolist(), self.barycentric[m], strict=True))
-            rows.append((twin, mirror_joint(joint), self.colours[m], t, [weight[v] for v in triangles[t].tolist()]))
+            rows.append((twin, mirror_joint(joint), self.colours[m], t, self.barycentric[m][corner[self.triangle[m]]]))
         return MarkerPlacement(
             self.labels + tuple(r[0] for r in rows), self.joints + tuple(r[1] for r in rows),
             self.colours + tuple(r[2] for r in rows), self.sets + tuple(() for _ in rows),
             np.concatenate([self.triangle, np.array([r[3] for r in rows], dtype=self.triangle.dtype)]),
             np.concatenate([self.barycentric, np.array([r[4] for r in rows]).reshape(-1, 3)]))
+
+
+def mirror_triangles(triangles: np.ndarray, mirror: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(twin (T,), corner (T, 3))``: each triangle's mirror image in the same triangulation (``-1`` where it
+    has none) and, for each corner of the twin, which corner of the original it mirrors, so that a point with
+    barycentric weights ``b`` on triangle ``t`` mirrors to ``b[corner[t]]`` on ``twin[t]``.
+    ``mirror (V,)``: the vertex at the mirror image of each vertex."""
+    tri = np.asarray(triangles, dtype=np.int64)
+    by_corners = {tuple(sorted(t)): i for i, t in enumerate(tri.tolist())}
+    twin = np.full(len(tri), -1, dtype=np.int64)
+    corner = np.tile(np.arange(3), (len(tri), 1))
+    mirrored = np.asarray(mirror)[tri]
+    for i, corners in enumerate(mirrored.tolist()):
+        t = by_corners.get(tuple(sorted(corners)))
+        if t is None:
+            continue
+        twin[i] = t
+        corner[i] = [corners.index(v) for v in tri[t].tolist()]
+    return twin, corner
 
 
 def _farthest_points(candidates: np.ndarray, points: np.ndarray, taken: np.ndarray, count: int,
@@ -177,7 +201,8 @@ def _assign_colours(positions: np.ndarray) -> list[str]:
 
 def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_names: tuple[str, ...],
                   min_height: float, dot_radius: float, rng: np.random.Generator,
-                  visible: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> MarkerPlacement:
+                  visible: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                  mirror: np.ndarray | None = None) -> MarkerPlacement:
     """Place the torso markers, then the arm-and-shoulder markers, on the subject at rest.
 
     ``rest_points (V, 3)`` metres, ``triangles (T, 3)``, ``weights`` (V, B) skin weights (sparse
@@ -186,7 +211,10 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
     apart. ``visible(triangle (C,), barycentric (C, 3)) -> (C,) bool``: the samples the reference scan will
     see (:func:`pipeline.synth.session.reference_visibility`), preferred in every region (the reference scan
     is where a person labels the markers, and a marker it misses is rarely named anywhere); a region takes
-    unseen samples only when the seen ones run out.
+    unseen samples only when the seen ones run out. ``mirror (V,)``: the vertex at the mirror image of each vertex
+    (the subject is symmetric about ``x = 0``); a :attr:`Region.paired` region then places half its markers on the
+    left, at least half the gap from the midline, and the mirror image of each on the right (labels alternate
+    left, right); without it every region is placed as a whole.
     """
     corners = rest_points[triangles]
     edges = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
@@ -196,6 +224,16 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
     positions = np.einsum("nk,nkd->nd", bary, corners[tri])
     normals = edges[tri] / np.maximum(2.0 * area[tri], 1e-300)[:, None]
     seen = np.ones(CANDIDATES, dtype=bool) if visible is None else np.asarray(visible(tri, bary), dtype=bool)
+    # Each candidate's mirror image (where its triangle has one), for the paired regions.
+    if mirror is not None:
+        twin_triangle, corner = mirror_triangles(triangles, mirror)
+        twin_tri = twin_triangle[tri]
+        has_twin = twin_tri >= 0
+        twin_bary = np.take_along_axis(bary, corner[tri], axis=1)
+        twin_tri = np.where(has_twin, twin_tri, tri)
+        twin_seen = np.ones(CANDIDATES, dtype=bool) if visible is None else \
+            np.asarray(visible(twin_tri, twin_bary), dtype=bool)
+        seen_pair = seen & twin_seen & has_twin
     w = weights.tocsr() if hasattr(weights, "tocsr") else np.asarray(weights)
     index = {name: i for i, name in enumerate(bone_names)}
     min_gap = 4.0 * dot_radius
@@ -213,40 +251,52 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
     owner = np.argmax(np.array(shares), axis=0)
     joint_index = {joint: k for k, joint in enumerate(region_bones)}
 
-    labels, joints, sets, chosen_all = [], [], [], []
+    labels, joints, sets, out_tri, out_bary = [], [], [], [], []
     taken = np.zeros((0, 3))
     for regions, painted in ((TORSO_REGIONS, ("torso",)), (ARM_SHOULDER_REGIONS, ("arm", "shoulder"))):
         for r in regions:
             k = joint_index[r.joint]
+            paired = r.paired and mirror is not None
             ok = (share(r.bones) >= r.min_share) & (positions[:, 1] > min_height)
             if r.dominant:
                 ok &= owner == k
             if r.other:
                 ok &= share(r.other) <= r.max_other
             edge = _edge_of_flat(positions, normals, ok, r.max_flat_cos) if r.max_flat_cos < 1.0 else ok
+            visible_here = seen_pair if paired else seen
+            count = (r.count + 1) // 2 if paired else r.count
             # A small body (a low height morph) may not have room: dots one diameter apart still
             # separate, and a flat segment's markers may then go on its faces too.
             tries = [(ok & edge, min_gap), (ok & edge, 0.75 * min_gap), (ok, min_gap), (ok, 0.75 * min_gap)]
             for n, (mask, gap) in enumerate(tries):
+                # A pair's two markers are at least the gap apart: the left one half the gap from the midline.
+                side = has_twin & (positions[:, 0] >= 0.5 * gap) if paired else True
                 try:
                     # As many as fit where the reference scan sees them (on the region's edges first, then
                     # anywhere on it), then the rest wherever they fit.
                     chosen: list[int] = []
-                    for pool, last in ((mask & seen, False), (ok & seen, False), (mask & ~seen, True)):
+                    pools = ((mask & visible_here, False), (ok & visible_here, False), (mask & ~visible_here, True))
+                    for pool, last in pools:
                         near = np.vstack([taken, positions[chosen]])
-                        chosen += _farthest_points(np.flatnonzero(pool), positions, near, r.count - len(chosen), gap,
-                                                   partial=not last)
+                        chosen += _farthest_points(np.flatnonzero(pool & side), positions, near, count - len(chosen),
+                                                   gap, partial=not last)
                     break
                 except ValueError:
                     if n == len(tries) - 1:
                         raise
-            taken = np.vstack([taken, positions[chosen]])
-            for k, c in enumerate(chosen, start=1):
+            placed = [(tri[c], bary[c]) for c in chosen]
+            if paired:  # left, right, left, right ...; an odd count drops the last right one
+                placed = [p for c, left in zip(chosen, placed, strict=True)
+                          for p in (left, (twin_tri[c], twin_bary[c]))]
+                placed = placed[:r.count]
+            for k, (t, b) in enumerate(placed, start=1):
                 labels.append(f"{r.prefix}{k:02d}")
                 joints.append(r.joint)
                 sets.append(painted)
-                chosen_all.append(c)
-    picked = np.array(chosen_all)
-    colours = _assign_colours(positions[picked])
-    return MarkerPlacement(tuple(labels), tuple(joints), tuple(colours), tuple(sets),
-                           tri[picked].astype(np.int64), bary[picked])
+                out_tri.append(t)
+                out_bary.append(b)
+            taken = np.vstack([taken, [b @ rest_points[triangles[t]] for t, b in placed]])
+    triangle = np.array(out_tri, dtype=np.int64)
+    barycentric = np.array(out_bary, dtype=np.float64)
+    colours = _assign_colours(np.einsum("mk,mkd->md", barycentric, rest_points[triangles[triangle]]))
+    return MarkerPlacement(tuple(labels), tuple(joints), tuple(colours), tuple(sets), triangle, barycentric)

@@ -185,7 +185,8 @@ def synthesize(root: str | os.PathLike[str], preset: str = "quick", seed: int = 
     reference = next(s for s in full_plan if s.dataset == "reference")
     placement = place_markers(subject.rest_points, subject.triangles, subject.weights, subject.bone_names,
                               y_min + 0.02, spec.dot_radius, rng,
-                              visible=reference_visibility(subject, reference.pose, config, seed))
+                              visible=reference_visibility(subject, reference.pose, config, seed),
+                              mirror=subject.mirror)
     # Seeds follow the scan's place in the full plan, so a scan's bytes do not depend on ``only``.
     keep = [i for i, s in enumerate(full_plan) if only is None or s.name in only or s.dataset == "reference"]
     plan = [full_plan[i] for i in keep]
