@@ -3,7 +3,8 @@
 ``run(session_dir)`` solves a virtual session's true visible marker positions (``truth/``; markers
 never seen are left out) three ways, in one process on the same machine: ``lm`` (the default),
 ``lbfgsb`` (L-BFGS-B with the analytic gradient, the paper's method) and ``lbfgsb-fd`` (L-BFGS-B
-with finite-difference gradients, cut off after ``fd_seconds``). Keys ``solve.lm.seconds``,
+with finite-difference gradients, cut off after ``fd_seconds``), and ``lm_cauchy``, LM with the solve
+stage's default loss (Cauchy at the least-squares RMS, which refines the least-squares fit). Keys ``solve.lm.seconds``,
 ``solve.lbfgsb.seconds`` and ``solve.speedup_vs_lbfgsb`` are the project's stable ones
 (ARCHITECTURE §5); ``solve.lbfgsb.cost_ratio`` is L-BFGS-B's final cost over LM's (>= 1: LM got
 at least as low).
@@ -63,6 +64,7 @@ def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
     spec = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
     # Scans where the hand is nearly hidden are solved anyway, as the solve stage does.
     lm = solve(spec, obs, method="lm", underdetermined="allow")
+    lm_cauchy = solve(spec, obs, method="lm", robust="cauchy", underdetermined="allow")
     lbfgsb = solve(spec, obs, method="lbfgsb", underdetermined="allow", max_seconds=lbfgsb_seconds)
     fd = solve(spec, obs, method="lbfgsb-fd", underdetermined="allow", max_seconds=fd_seconds)
     out: dict[str, Any] = {
@@ -71,6 +73,8 @@ def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
         "solve.machine": f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPUs".strip(),
     }
     out |= _figures("solve.lm", lm) | _figures("solve.lbfgsb", lbfgsb) | _figures("solve.lbfgsb_fd", fd)
+    out |= _figures("solve.lm_cauchy", lm_cauchy)
+    out["solve.lm_cauchy.seconds_vs_lm"] = round(lm_cauchy.seconds / lm.seconds, 2)
     out["solve.speedup_vs_lbfgsb"] = round(lbfgsb.seconds / lm.seconds, 2)
     out["solve.lbfgsb.cost_ratio"] = lbfgsb.cost / lm.cost
     out["solve.speedup_vs_lbfgsb_fd"] = round(fd.seconds / lm.seconds, 2)  # a lower bound when fd was cut off

@@ -179,7 +179,8 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from pipeline.stages import solve
     from pipeline.usd.skeleton import read_skeleton
 
-    layout, _ = _run_one_stage(args, "solve", solve.SolveConfig(method=args.method, robust=args.robust))
+    layout, _ = _run_one_stage(args, "solve", solve.SolveConfig(
+        method=args.method, robust=None if args.robust == "none" else args.robust))
     rig = read_skeleton(layout.skeleton_layer)["report"]
     table = Table(title=f"solve ({rig.get('method')}, robust {rig.get('robust')})")
     for column in ("scan", "residual RMS (mm)"):
@@ -382,8 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("asset", metavar="ASSET")
     p.add_argument("--method", choices=("lm", "lbfgsb"), default="lm",
                    help="lm: sparse Levenberg-Marquardt (default); lbfgsb: the paper's L-BFGS-B")
-    p.add_argument("--robust", choices=("soft_l1", "huber", "cauchy", "arctan"), default=None,
-                   help="a robust loss against mislabelled markers (default: plain least squares)")
+    p.add_argument("--robust", choices=("cauchy", "soft_l1", "huber", "arctan", "none"), default="cauchy",
+                   help="the loss on each marker's distance, at the least-squares fit's RMS (default cauchy: "
+                        "skin that lags its bone and mislabelled markers weigh less); none: plain least squares")
     p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")
 
     p = add("evaluate", cmd_evaluate, "Measure an asset against a virtual session's ground truth.")

@@ -231,15 +231,18 @@ def test_both_methods_reach_the_same_minimum(spec):
     assert lm.iterations < lbfgsb.iterations
 
 
-def test_robust_loss_flags_a_mislabelled_marker(spec, exact):
+@pytest.mark.parametrize("loss", ["soft_l1", "cauchy"])
+def test_robust_loss_flags_a_mislabelled_marker(spec, exact, loss):
     obs = exact.observations
     positions = obs.positions.copy()
     s = obs.scans.index("arm_02")
     m = next(m for m, j in enumerate(obs.joints) if j == "l_shoulder" and np.isfinite(positions[s, m, 0]))
     positions[s, m] += [0.024, 0.0, 0.032]  # the dot labelled m is a neighbour's, 4 cm away
     mislabelled = replace(obs, positions=positions)
-    robust = solve(spec, mislabelled, robust="soft_l1", bone_prior=0.0)
+    robust = solve(spec, mislabelled, robust=loss, bone_prior=0.0)
     plain = solve(spec, mislabelled, bone_prior=0.0)
+    # The loss refines the least-squares fit, at that fit's RMS distance (no prior rounds here: the same fit).
+    assert robust.robust_scale == pytest.approx(plain.rms, rel=1e-9)
     assert [(o.scan, o.label) for o in robust.outliers] == [("arm_02", obs.labels[m])]
     assert robust.outliers[0].distance > 0.035
     others, plain_others = robust.residuals.copy(), plain.residuals.copy()

@@ -165,7 +165,8 @@ class SolveResult:
     their RMS over the seen markers; ``rms``: over everything. ``outliers``: marker/scan pairs
     beyond the threshold, largest first; ``underdetermined``: (scan, joint) pairs with too few
     markers seen (locked at zero with ``underdetermined="lock"``, solved with ``"allow"``).
-    ``iterations``: both solves together;
+    ``robust_scale``: the robust loss's scale (metres) as used, None for least squares. ``iterations``: every
+    solve together;
     ``seconds``: wall time; ``cost``: the objective's final value (half eq. 3's sum, robust loss
     applied, plus the gauge and bone-prior terms);
     ``converged``: both solves met their tolerances (not their iteration or time limits).
@@ -173,6 +174,7 @@ class SolveResult:
 
     method: str
     robust: str | None
+    robust_scale: float | None
     joints: tuple[str, ...]
     scans: tuple[str, ...]
     kinematics: Kinematics
@@ -746,7 +748,7 @@ def _underdetermined(model: KinematicModel, obs: MarkerObservations, seen: NDArr
 
 
 def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "lm", robust: str | None = None,
-          *, robust_scale: float = 0.005, outlier_threshold: float = 0.02, min_markers: int = 3,
+          *, robust_scale: float | None = None, outlier_threshold: float = 0.02, min_markers: int = 3,
           underdetermined: str = "error", bone_prior: float = 1.0, prior_rounds: int = 8,
           prior_decay: float = 0.25, prior_tolerance: float = 1e-4, max_iterations: int | None = None,
           max_seconds: float | None = None) -> SolveResult:
@@ -756,9 +758,13 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     gradient, the paper's) or ``"lbfgsb-fd"`` (finite-difference gradient, for benchmarks).
     ``robust``: None (least squares) or one of scipy's losses ``"soft_l1"``, ``"huber"``,
     ``"cauchy"``, ``"arctan"`` applied to each marker's distance with ``robust_scale`` metres
-    (distances well below it count as squares). ``outlier_threshold`` (metres): marker/scan pairs
-    whose final distance exceeds it are reported. ``min_markers``: a joint whose rotation is free
-    in a scan needs that many seen markers on it or below it; ``underdetermined="error"`` raises an
+    (distances well below it count as squares; None: the least-squares fit's RMS marker distance).
+    The loss refines a least-squares solve (both its steps, m locked then free) before the prior's rounds:
+    started far from the answer, a robust loss would discount the very markers that have to pull a limb
+    into place (measured: a small female's hand markers, and her forearm 69 mm long).
+    ``outlier_threshold`` (metres): marker/scan pairs whose final distance exceeds it are reported.
+    ``min_markers``: a joint whose rotation is free in a scan needs that many seen markers on it or below
+    it; ``underdetermined="error"`` raises an
     InputError naming the joint and the scans; ``"lock"`` locks it at zero in those scans (§3.3's
     remedy, right when the subject held that joint neutral); ``"allow"`` solves it anyway (the
     damping keeps what the markers cannot see near its initial rigid fit). Both list the pairs in
@@ -786,7 +792,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         raise InputError("solve.robust", f"unknown robust loss '{robust}' (known: {', '.join(ROBUST_LOSSES)})")
     if underdetermined not in UNDERDETERMINED:
         raise InputError("solve.underdetermined", f"expected one of {', '.join(UNDERDETERMINED)}")
-    if not robust_scale > 0 or not outlier_threshold > 0:
+    if (robust_scale is not None and not robust_scale > 0) or not outlier_threshold > 0:
         raise InputError("solve", "robust_scale and outlier_threshold must be positive metres")
     observed, seen = _validated(spec, observations)
     obs = observations
@@ -847,7 +853,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     is_translation = np.array([".translation." in label for label in model.global_labels], dtype=bool)
     problem = _Problem(model, marker_joint, observed, seen & in_ref[None], pose_free, np.zeros(m_count, dtype=bool),
                        True, pose_scale, np.where(is_translation, global_scale, 0.0), local_scale,
-                       robust, robust_scale, glob.copy(),
+                       None, 1.0, glob.copy(),
                        np.diag(np.where(is_translation, bone_prior, 0.0))[is_translation],
                        tuple(np.flatnonzero(np.array(obs.datasets) == d) for d in dict.fromkeys(obs.datasets)))
     # The first solve only has to bring the poses near the valley; its slow tail (a flat valley
@@ -863,6 +869,13 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         params = replace(params, local=local)
     problem = replace(problem, active=seen, marker_free=np.ones(m_count, dtype=bool), global_scale=global_scale)
     params, it2, ok2 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
+    if robust is not None:
+        if robust_scale is None:
+            distance = np.linalg.norm(_terms(problem, params, jacobian=False).residual[seen], axis=-1)
+            robust_scale = max(float(np.sqrt(np.mean(distance ** 2))), 1e-6)
+        problem = replace(problem, robust=robust, robust_scale=robust_scale)
+        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
+        it2, ok2 = it2 + it3, ok2 and ok3
     # Loosen the prior only along the combinations of bone translations the markers decide (re-judged each
     # round: as the loosened bones settle the misfit drops and more may qualify); along the others it stays
     # at the template, at full weight.
@@ -896,7 +909,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     outliers = sorted((Outlier(obs.scans[s], obs.labels[m], float(distance[s, m])) for s, m in pairs),
                       key=lambda o: -o.distance)
     return SolveResult(
-        method=method, robust=robust, joints=names, scans=tuple(obs.scans), kinematics=kinematics, poses=poses,
+        method=method, robust=robust, robust_scale=robust_scale if robust is not None else None, joints=names,
+        scans=tuple(obs.scans), kinematics=kinematics, poses=poses,
         local_markers=LocalMarkers(tuple(obs.labels), tuple(obs.joints), params.local.copy()),
         frames=kin.frames(model.parents, kinematics, poses), residuals=distance, residual_scan=per_scan,
         residual_marker=per_marker, rms=float(np.sqrt(np.nanmean(distance ** 2))), outliers=tuple(outliers),

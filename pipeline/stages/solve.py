@@ -27,7 +27,9 @@ class SolveConfig:
     """The solve stage's options (``posable solve --method --robust``)."""
 
     method: str = "lm"
-    robust: str | None = None
+    # Cauchy at the least-squares fit's RMS: skin that lags its bone in a scan's extreme pose weighs less, which
+    # moves the joint centres toward the true ones (docs/solve-accuracy.md, session 6).
+    robust: str | None = "cauchy"
 
     def as_dict(self) -> dict:
         return {"method": self.method, "robust": self.robust}
@@ -102,7 +104,9 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
     names = list(spec.names)  # the solver's joint order: the template's, parents first
     parents = [names.index(j.parent) if j.parent else -1 for j in spec.joints]
     report = {
-        "method": result.method, "robust": result.robust or "none", "rms_mm": float(result.rms * 1000),
+        "method": result.method, "robust": result.robust or "none",
+        "robust_scale_mm": float(result.robust_scale * 1000) if result.robust_scale is not None else 0.0,
+        "rms_mm": float(result.rms * 1000),
         "iterations": int(result.iterations), "seconds": float(result.seconds), "converged": bool(result.converged),
         "residual_scan_mm": {s: float(r * 1000) for s, r in zip(result.scans, result.residual_scan, strict=True)},
         "residual_dataset_mm": _per_dataset(obs.datasets, result.residuals),
