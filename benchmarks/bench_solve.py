@@ -74,6 +74,7 @@ def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
     }
     out |= _figures("solve.lm", lm) | _figures("solve.lbfgsb", lbfgsb) | _figures("solve.lbfgsb_fd", fd)
     out |= _figures("solve.lm_cauchy", lm_cauchy)
+    out["solve.lm_cauchy.lm_seconds"] = out["solve.lm.seconds"]  # the least-squares LM it is compared with
     out["solve.lm_cauchy.seconds_vs_lm"] = round(lm_cauchy.seconds / lm.seconds, 2)
     out["solve.speedup_vs_lbfgsb"] = round(lbfgsb.seconds / lm.seconds, 2)
     out["solve.lbfgsb.cost_ratio"] = lbfgsb.cost / lm.cost
