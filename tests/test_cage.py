@@ -26,10 +26,12 @@ from pipeline.core.subdivision import Subdivision
 from pipeline.errors import InputError
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
-# Two bent-elbow arm scans: with arm_11 alone (bent and twisted 130 degrees) the elbow's axis is not determined,
-# and the solve may trade the bend for the forearm's twist (elbow -18, twist 175 degrees at 2.2 mm residual), a
-# skeleton whose forearm then wrings the cage; arm_10 bends without the twist and separates the two.
-SCANS = ("arm_10", "arm_11", "shoulder_02", "shoulder_08", "torso_03")
+# Two bent-elbow arm scans and a twisted one: with arm_11 alone (bent and twisted 130 degrees) the elbow's axis is
+# not determined, and the solve may trade the bend for the forearm's twist (elbow -18, twist 175 degrees at 2.2 mm
+# residual), a skeleton whose forearm then wrings the cage; arm_10 bends without the twist and fixes the elbow's
+# axis. The twist's axis needs arm_03 (twisted, straight): without it the solve put the forearm's axis across the
+# forearm (z 0.9), arm_11 bent -30 degrees, and the Cauchy loss of session 6 flipped a face of that pose.
+SCANS = ("arm_03", "arm_10", "arm_11", "shoulder_02", "shoulder_08", "torso_03")
 
 # Hand-set local rotations (axis in the parent's frame, degrees) on top of the bind pose.
 EXTREME_POSES = {
