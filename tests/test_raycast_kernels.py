@@ -51,18 +51,28 @@ def test_refined_hits_equal_the_numpy_formula():
     np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-15)  # metres; numpy's einsum pairs the products apart
 
 
-def test_nearer_valid_hits_equal_the_numpy_selection():
-    rng = np.random.default_rng(2)
-    n, t_count = 4000, 50
+def _random_rays(rng: np.random.Generator, n: int, t_count: int):
+    """Unit triangle normals ``(t_count, 3)``, unit ray directions ``(n, 3)`` and distance limits ``(n,)`` (m)."""
     normals = rng.normal(size=(t_count, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     unit = rng.normal(size=(n, 3))
     unit /= np.linalg.norm(unit, axis=1, keepdims=True)
-    limit = rng.uniform(0.01, 0.05, n)
+    return normals, unit, rng.uniform(0.01, 0.05, n)
+
+
+def _random_hits(rng: np.random.Generator, n: int, t_count: int):
+    """Hit triangles ``(n,)`` (-1: a miss) and their distances ``(n,)`` (inf at a miss), some a rounding behind."""
+    tri = rng.integers(-1, t_count, n)
+    return np.where(tri >= 0, rng.uniform(-1e-7, 0.07, n), np.inf), tri
+
+
+def test_nearer_valid_hits_equal_the_numpy_selection():
+    rng = np.random.default_rng(2)
+    n, t_count = 4000, 50
+    normals, unit, limit = _random_rays(rng, n, t_count)
     sides = []
     for _ in range(2):
-        tri = rng.integers(-1, t_count, n)
-        t = np.where(tri >= 0, rng.uniform(-1e-7, 0.07, n), np.inf)
+        t, tri = _random_hits(rng, n, t_count)
         t[:50] = 0.02  # ties between the two rays
         sides.append((t, tri))
     d, tri = nearer_valid_hits(*sides[0], *sides[1], unit, normals, limit, 0.1)
@@ -86,13 +96,8 @@ def test_nearer_valid_hits_equal_the_numpy_selection():
 def test_minus_reach_stops_where_a_valid_plus_hit_already_wins():
     rng = np.random.default_rng(3)
     n, t_count = 4000, 50
-    normals = rng.normal(size=(t_count, 3))
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    unit = rng.normal(size=(n, 3))
-    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
-    limit = rng.uniform(0.01, 0.05, n)
-    tri = rng.integers(-1, t_count, n)
-    t = np.where(tri >= 0, rng.uniform(-1e-7, 0.07, n), np.inf)
+    normals, unit, limit = _random_rays(rng, n, t_count)
+    t, tri = _random_hits(rng, n, t_count)
     reach = minus_reach(t, tri, unit, normals, limit, 0.1)
     facing = np.where(tri >= 0, np.einsum("ij,ij->i", normals[np.maximum(tri, 0)], unit), -np.inf)
     valid = (tri >= 0) & (np.abs(t) <= limit) & (facing > 0.1)
