@@ -871,13 +871,13 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     params, it2, ok2 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
     # Gauss-Newton on a robust loss (its weights held per step) converges linearly: its tail is cut at a relative
     # decrease of 1e-8 (on the paper session the bones stay within 0.03 mm of 1e-10's, in 60 % of the time).
-    fine = 1e-10 if robust is None else 1e-8
+    tail_ftol = 1e-10 if robust is None else 1e-8
     if robust is not None:
         if robust_scale is None:
             distance = np.linalg.norm(_terms(problem, params, jacobian=False).residual[seen], axis=-1)
             robust_scale = max(float(np.sqrt(np.mean(distance ** 2))), 1e-6)
         problem = replace(problem, robust=robust, robust_scale=robust_scale)
-        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=fine)
+        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=tail_ftol)
         it2, ok2 = it2 + it3, ok2 and ok3
     # Loosen the prior only along the combinations of bone translations the markers decide (re-judged each
     # round: as the loosened bones settle the misfit drops and more may qualify); along the others it stays
@@ -893,7 +893,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         target = np.where(decided, basis.T @ before, basis.T @ glob)
         centre = np.where(is_translation, basis @ target, glob)
         problem = replace(problem, prior_centre=centre, prior_rows=weight[:, None] * basis.T)
-        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=fine)
+        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=tail_ftol)
         it2, ok2 = it2 + it3, ok2 and ok3
         moved = np.max(np.abs(np.where(is_translation, params.glob - before, 0.0)), initial=0.0)
         if moved < prior_tolerance and int(decided.sum()) == decided_before:
