@@ -4,7 +4,8 @@
 never seen are left out) three ways, in one process on the same machine: ``lm`` (the default),
 ``lbfgsb`` (L-BFGS-B with the analytic gradient, the paper's method) and ``lbfgsb-fd`` (L-BFGS-B
 with finite-difference gradients, cut off after ``fd_seconds``), and ``lm_cauchy``, LM with the solve
-stage's default loss (Cauchy at the least-squares RMS, which refines the least-squares fit). Keys ``solve.lm.seconds``,
+stage's default loss (Cauchy at the least-squares RMS, which refines the least-squares fit).
+Keys ``solve.lm.seconds``,
 ``solve.lbfgsb.seconds`` and ``solve.speedup_vs_lbfgsb`` are the project's stable ones
 (ARCHITECTURE §5); ``solve.lbfgsb.cost_ratio`` is L-BFGS-B's final cost over LM's (>= 1: LM got
 at least as low).
@@ -74,7 +75,6 @@ def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
     }
     out |= _figures("solve.lm", lm) | _figures("solve.lbfgsb", lbfgsb) | _figures("solve.lbfgsb_fd", fd)
     out |= _figures("solve.lm_cauchy", lm_cauchy)
-    out["solve.lm_cauchy.lm_seconds"] = out["solve.lm.seconds"]  # the least-squares LM it is compared with
     out["solve.lm_cauchy.seconds_vs_lm"] = round(lm_cauchy.seconds / lm.seconds, 2)
     out["solve.speedup_vs_lbfgsb"] = round(lbfgsb.seconds / lm.seconds, 2)
     out["solve.lbfgsb.cost_ratio"] = lbfgsb.cost / lm.cost

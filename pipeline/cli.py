@@ -179,8 +179,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from pipeline.stages import solve
     from pipeline.usd.skeleton import read_skeleton
 
-    layout, _ = _run_one_stage(args, "solve", solve.SolveConfig(
-        method=args.method, robust=None if args.robust == "none" else args.robust))
+    layout, _ = _run_one_stage(args, "solve", solve.SolveConfig(method=args.method, robust=solve.loss_of(args.robust)))
     rig = read_skeleton(layout.skeleton_layer)["report"]
     table = Table(title=f"solve ({rig.get('method')}, robust {rig.get('robust')})")
     for column in ("scan", "residual RMS (mm)"):

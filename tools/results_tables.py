@@ -106,7 +106,7 @@ def speeds_table(r: dict[str, Any]) -> str:
          f"L-BFGS-B finite differences, stopped at {_f(g('solve.lbfgsb_fd.seconds'), 0)} s at "
          f"{_f(g('solve.lbfgsb_fd.cost_ratio'), 1)}x the cost", f">= {_f(g('solve.speedup_vs_lbfgsb_fd'), 1)}x"),
         ("solve, same, the stage's loss (Cauchy at the least-squares RMS, after it)",
-         f"LM {_f(g('solve.lm_cauchy.seconds'), 1)} s", f"LM least squares {_f(g('solve.lm_cauchy.lm_seconds'), 1)} s",
+         f"LM {_f(g('solve.lm_cauchy.seconds'), 1)} s", f"LM least squares {_f(g('solve.lm.seconds'), 1)} s",
          f"{_f(g('solve.lm_cauchy.seconds_vs_lm'))}x the time"),
         ("k-NN pose-space weights, 100 examples x 10k queries",
          f"{_f(g('posespace_weights.knn_queries_per_second') / 1e6)} M queries/s", "per-query Python loop",

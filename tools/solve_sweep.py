@@ -48,7 +48,7 @@ def measured(folder: Path, robust: str | None, scale: float | None) -> dict:
     """The solve of ``folder``'s labelled markers with one loss, against its truth (mm and %)."""
     from pipeline.asset import checked_layout
     from pipeline.core.posesolve import solve
-    from pipeline.evaluate.solve import BONES
+    from pipeline.evaluate.solve import bone_errors
     from pipeline.evaluate.truth import scan_truth, truth_index
     from pipeline.session import load_session
     from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
@@ -62,10 +62,8 @@ def measured(folder: Path, robust: str | None, scale: float | None) -> dict:
     true = dict(zip(truth_index(truth_dir)["joint_names"], scan_truth(truth_dir, session.reference_scan)[
         "joint_centres"], strict=True))
     solved = dict(zip(result.joints, result.frames[obs.reference][:, :3, 3], strict=True))
-    bones = {}
-    for bone, (a, b, ta, tb) in BONES.items():
-        mine, real = np.linalg.norm(solved[a] - solved[b]), np.linalg.norm(true[ta] - true[tb])
-        bones[bone] = ((mine - real) * 1000, (mine - real) / real * 100)
+    bones = {name: (b["solved_mm"] - b["true_mm"], (b["solved_mm"] - b["true_mm"]) / b["true_mm"] * 100)
+             for name, b in bone_errors(solved, true).items()}
     midline = (solved["l_shoulder"] + solved["r_shoulder"] - true["upperarm01.L"] - true["upperarm01.R"]) / 2
     return {"bones": bones, "shoulder_x_mm": (solved["l_shoulder"] - true["upperarm01.L"])[0] * 1000,
             "midline_x_mm": midline[0] * 1000, "rms_mm": result.rms * 1000,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,7 @@ from pipeline.asset import AssetLayout
 from pipeline.errors import InputError
 from pipeline.evaluate.truth import heldout_truth, mocap_marker_labels, scan_truth, truth_index
 from pipeline.session import Session
+from pipeline.stages.solve import loss_of
 
 NAME = "solve"
 
@@ -61,12 +63,7 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     solved = {n: rig["bind"][j][:3, 3] for j, n in enumerate(names)}
     truth = scan_truth(truth_dir, session.reference_scan)
     true_joint = dict(zip(index["joint_names"], truth["joint_centres"], strict=True))
-    bones = {}
-    for bone, (a, b, ta, tb) in BONES.items():
-        mine = float(np.linalg.norm(solved[a] - solved[b]))
-        real = float(np.linalg.norm(true_joint[ta] - true_joint[tb]))
-        bones[bone] = {"solved_mm": mine * 1000, "true_mm": real * 1000, "error_mm": abs(mine - real) * 1000,
-                       "error_pct": abs(mine - real) / real * 100}
+    bones = bone_errors(solved, true_joint)
     errors = [b["error_mm"] for b in bones.values()]
 
     spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(rig["marker_labels"], rig["marker_joints"], strict=True)))
@@ -75,10 +72,9 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     frames = _heldout_frames(truth_dir, index, local.labels)
     fit = solve_pose(spec, kinematics, local, frames)
     report = rig["report"]
-    robust = str(report.get("robust", "none"))
     floor = rigid_floor(layout, session, truth_dir, true_joint, dict(zip(names, kinematics.bone_translations,
                                                                          strict=True)),
-                        dict(zip(names, kinematics.axes, strict=True)), None if robust == "none" else robust)
+                        dict(zip(names, kinematics.axes, strict=True)), loss_of(report.get("robust")))
     return {
         "residual_rms_mm": float(report.get("rms_mm", np.nan)),
         "residual_dataset_mm": {k: float(v) for k, v in report.get("residual_dataset_mm", {}).items()},
@@ -92,6 +88,18 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
         "seconds": float(report.get("seconds", np.nan)),
         "method": str(report.get("method", "")),
     }
+
+
+def bone_errors(solved: Mapping[str, np.ndarray], true_joint: Mapping[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Each bone of :data:`BONES` from joint centres ``(3,)`` in metres (solved joint -> centre, true joint ->
+    centre, the same pose): ``solved_mm``, ``true_mm``, ``error_mm`` (absolute) and ``error_pct``."""
+    bones = {}
+    for bone, (a, b, ta, tb) in BONES.items():
+        mine = float(np.linalg.norm(solved[a] - solved[b]))
+        real = float(np.linalg.norm(true_joint[ta] - true_joint[tb]))
+        bones[bone] = {"solved_mm": mine * 1000, "true_mm": real * 1000, "error_mm": abs(mine - real) * 1000,
+                       "error_pct": abs(mine - real) / real * 100}
+    return bones
 
 
 def _heldout_frames(truth_dir: Path, index: dict[str, Any], labels: tuple[str, ...]) -> np.ndarray:

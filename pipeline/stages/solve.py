@@ -35,6 +35,12 @@ class SolveConfig:
         return {"method": self.method, "robust": self.robust}
 
 
+def loss_of(name: str | None) -> str | None:
+    """The solve's robust loss for its name on the command line or in the rig's report: ``"none"`` (or None) is
+    plain least squares."""
+    return None if name in (None, "none") else name
+
+
 def observations(context: StageContext):
     """The session's labelled markers as a :class:`~pipeline.core.posesolve.MarkerObservations`.
 
