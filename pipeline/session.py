@@ -81,6 +81,7 @@ class MarkerModel(_Strict):
     colour: str
     joint: str
     sets: list[Literal["arm", "shoulder", "torso"]] = Field(min_length=1)
+    mirror: Name | None = None
 
 
 class MarkerSetModel(_Strict):
@@ -125,12 +126,14 @@ class ScanSpec:
 
 @dataclass(frozen=True)
 class MarkerSpec:
-    """One skin marker: label, colour name, the skeleton joint it rides on, the data sets it is painted for."""
+    """One skin marker: label, colour name, the skeleton joint it rides on, the data sets it is painted for, and
+    the label of the marker painted at its mirror image across the midline (None: none)."""
 
     label: str
     colour: str
     joint: str
     sets: tuple[str, ...]
+    mirror: str | None = None
 
 
 @dataclass(frozen=True)
@@ -145,6 +148,11 @@ class MarkerSet:
     @property
     def labels(self) -> tuple[str, ...]:
         return tuple(m.label for m in self.markers)
+
+    @property
+    def mirror_pairs(self) -> tuple[tuple[str, str], ...]:
+        """``(label, its mirror's label)`` for each pair of markers painted as mirror images, once per pair."""
+        return tuple((m.label, m.mirror) for m in self.markers if m.mirror is not None and m.label < m.mirror)
 
     def for_dataset(self, dataset: str) -> tuple[MarkerSpec, ...]:
         """Markers painted in scans of ``dataset``; the reference scan carries all of them."""
@@ -194,6 +202,26 @@ class Session:
         return self.root / "truth"
 
 
+def _mirror_labels(model: MarkerSetModel, path: Path) -> dict[str, str]:
+    """Each paired marker's mirror label, both ways round (a pair may be declared on one marker or on both)."""
+    by_label = {m.label: (i, m) for i, m in enumerate(model.markers)}
+    mirror: dict[str, str] = {}
+    for i, m in enumerate(model.markers):
+        if m.mirror is None:
+            continue
+        where = f"key 'markers[{i}].mirror'"
+        if m.mirror not in by_label:
+            raise InputError(path, f"{where}: marker '{m.label}' names unknown mirror marker '{m.mirror}'")
+        twin = by_label[m.mirror][1]
+        if twin.label == m.label or twin.joint != m.joint:
+            raise InputError(path, f"{where}: marker '{m.label}' and its mirror '{twin.label}' must be two "
+                                   f"markers on one joint (got '{m.joint}' and '{twin.joint}')")
+        for a, b in ((m.label, twin.label), (twin.label, m.label)):
+            if mirror.setdefault(a, b) != b:
+                raise InputError(path, f"{where}: marker '{a}' is paired with both '{mirror[a]}' and '{b}'")
+    return mirror
+
+
 def load_markerset(path: Path, known_joints: tuple[str, ...] | None = None) -> MarkerSet:
     """Read and validate ``markerset.toml``: unique labels, known colours and joints."""
     model: MarkerSetModel = _validated(MarkerSetModel, read_toml(path), path)
@@ -210,10 +238,12 @@ def load_markerset(path: Path, known_joints: tuple[str, ...] | None = None) -> M
         if m.joint not in known_joints:
             raise InputError(path, f"key 'markers[{i}].joint': marker '{m.label}' names unknown joint "
                                    f"'{m.joint}' (skeleton joints: {', '.join(known_joints)})")
+    mirror = _mirror_labels(model, path)
     return MarkerSet(
         path=path,
         colours={k: (v[0], v[1], v[2]) for k, v in model.colours.items()},
-        markers=tuple(MarkerSpec(m.label, m.colour, m.joint, tuple(m.sets)) for m in model.markers),
+        markers=tuple(MarkerSpec(m.label, m.colour, m.joint, tuple(m.sets), mirror.get(m.label))
+                      for m in model.markers),
         dot_radius=model.dot_radius_mm / 1000.0,
     )
 

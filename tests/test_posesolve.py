@@ -54,9 +54,10 @@ def _gauge_fixed(model: kin.KinematicModel, glob: np.ndarray) -> np.ndarray:
 
 
 def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder",) * 4 + ("torso",) * 3,
-           noise: float = 0.0, scale: float = 1.0, still: tuple[str, ...] = ()) -> Truth:
+           noise: float = 0.0, scale: float = 1.0, still: tuple[str, ...] = (), paired: bool = False) -> Truth:
     """``scale``: the true bone translations are the template's times this (plus 1 cm noise); ``still``: joints
-    that turn in no scan."""
+    that turn in no scan; ``paired``: the midline joints' markers painted in mirror pairs (the first two of a
+    joint, the next two, ...), declared in the observations."""
     spec = load_skeleton()
     model = kin.kinematic_model(spec)
     rng = np.random.default_rng(seed)
@@ -93,6 +94,13 @@ def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder"
         child = np.flatnonzero(model.parents == j)
         along = 0.5 * kinematics.bone_translations[child[0]] if child.size else np.zeros(3)
         local[m] = along + rng.normal(scale=0.05, size=3)
+    pairs = []
+    if paired:
+        for joint in ("base", "waist", "abdomen"):
+            mine = [m for m, j in enumerate(joints) if j == joint]
+            pairs += list(zip(mine[0:-1:2], mine[1::2], strict=False))
+        for a, b in pairs:
+            local[b] = local[a] * [-1.0, 1.0, 1.0]
     params = kin.params_of(model, kinematics, poses, local)
     positions = kin.marker_positions(model, params, marker_joint)
     positions += rng.normal(scale=noise, size=positions.shape)
@@ -108,7 +116,7 @@ def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder"
         positions[s, hidden] = np.nan
     scans = tuple("reference" if d == "reference" else f"{d}_{s:02d}" for s, d in enumerate(datasets))
     obs = MarkerObservations(scans, datasets, tuple(f"M{m:02d}" for m in range(len(joints))), tuple(joints),
-                             positions, 0)
+                             positions, 0, tuple(pairs))
     return Truth(obs, kinematics, poses, local, model)
 
 
@@ -229,6 +237,44 @@ def test_both_methods_reach_the_same_minimum(spec):
     np.testing.assert_allclose(lbfgsb.residuals, lm.residuals, atol=2e-5)
     np.testing.assert_allclose(lbfgsb.kinematics.bone_translations, lm.kinematics.bone_translations, atol=2e-4)
     assert lm.iterations < lbfgsb.iterations
+
+
+def test_mirror_pairs_pin_the_midline(spec):
+    """Markers painted in mirror pairs on the midline joints: with the pairs declared, the solved midline (the
+    plane the right side mirrors the left through, the abdomen's x in the reference pose) is where the paint is
+    symmetric, despite noise that moves it without them; both minimisers agree on the objective with the
+    pairs' term (the LM normal equations and the L-BFGS-B gradient carry it alike)."""
+    truth = _truth(seed=1, datasets=("arm", "shoulder") + ("torso",) * 3, noise=0.003, paired=True)
+    obs = truth.observations
+    assert len(obs.mirror_pairs) == 7
+    true_x = kin.frames(truth.model.parents, truth.kinematics, truth.poses)[0, truth.model.index("abdomen"), 0, 3]
+
+    def midline_error(result) -> float:
+        return abs(result.frames[obs.reference, result.joints.index("abdomen"), 0, 3] - true_x)
+
+    pinned = solve(spec, obs, prior_rounds=0)
+    free = solve(spec, replace(obs, mirror_pairs=()), prior_rounds=0)
+    # Measured: 0.05 mm with the pairs, 12.6 mm without (seeds 0-3: 0.05-0.7 mm against 0.3-12.6 mm).
+    assert midline_error(pinned) < 0.2e-3 and midline_error(free) > 5e-3
+    a, b = np.array(obs.mirror_pairs).T
+    local = pinned.local_markers.positions
+    asymmetry = np.abs(local[a] - local[b] * [-1.0, 1.0, 1.0]).max()
+    assert asymmetry < 2e-3  # ten observations' worth: the noise leaves them a little apart
+    lbfgsb = solve(spec, obs, method="lbfgsb", prior_rounds=0)
+    assert abs(lbfgsb.cost - pinned.cost) <= 1e-5 * pinned.cost
+    np.testing.assert_allclose(lbfgsb.local_markers.positions, local, atol=2e-4)
+
+
+def test_mirror_pairs_off_the_midline_are_input_errors(spec, exact):
+    obs = exact.observations
+    shoulder = [m for m, j in enumerate(obs.joints) if j == "l_shoulder"]
+    waist = obs.joints.index("waist")
+    for pairs, expected in (([(shoulder[0], shoulder[1])], "one midline joint"),
+                            ([(shoulder[0], waist)], "one midline joint"),
+                            ([(waist, waist)], "not its own mirror")):
+        with pytest.raises(InputError, match=expected) as err:
+            solve(spec, replace(obs, mirror_pairs=tuple(pairs)))
+        assert obs.labels[pairs[0][0]] in str(err.value)
 
 
 @pytest.mark.parametrize("loss", ["soft_l1", "cauchy"])

@@ -105,12 +105,31 @@ def test_toml_syntax_error_names_line(tmp_path):
         load_session(root)
 
 
+def test_mirror_pairs_load_once_per_pair(tmp_path):
+    """A pair declared on one marker or on both is one pair."""
+    extra = [{"label": f"WAIS0{k}", "colour": "red", "joint": "waist", "sets": ["torso"]} for k in (2, 3, 4)]
+    extra[0]["mirror"] = "WAIS01"
+    extra[1]["mirror"], extra[2]["mirror"] = "WAIS04", "WAIS03"
+    path = tmp_path / "markerset.toml"
+    path.write_text(tomli_w.dumps({**MARKERSET, "markers": [*MARKERSET["markers"], *extra]}))
+    markerset = load_markerset(path)
+    assert markerset.mirror_pairs == (("WAIS01", "WAIS02"), ("WAIS03", "WAIS04"))
+    assert [m.mirror for m in markerset.markers] == [None, "WAIS02", "WAIS01", "WAIS04", "WAIS03"]
+
+
 @pytest.mark.parametrize(("change", "expected"), [
     (lambda m: m["markers"][1].update(joint="l_knee"), "unknown joint 'l_knee'"),
     (lambda m: m["markers"][1].update(colour="teal"), "colour 'teal'"),
     (lambda m: m["markers"][1].update(label="LUPA01"), "declared twice"),
     (lambda m: m["colours"].update(red=[300, 0, 0]), "key 'colours.red[0]'"),
     (lambda m: m["markers"][0].update(sets=[]), "key 'markers[0].sets'"),
+    (lambda m: m["markers"][1].update(mirror="WAIS09"), "marker 'WAIS01' names unknown mirror marker 'WAIS09'"),
+    (lambda m: m["markers"][1].update(mirror="LUPA01"), "must be two markers on one joint"),
+    (lambda m: m["markers"][1].update(mirror="WAIS01"), "must be two markers on one joint"),
+    (lambda m: m["markers"].extend([{"label": "WAIS02", "colour": "red", "joint": "waist", "sets": ["torso"],
+                                     "mirror": "WAIS01"},
+                                    {"label": "WAIS03", "colour": "red", "joint": "waist", "sets": ["torso"],
+                                     "mirror": "WAIS01"}]), "'WAIS01' is paired with both 'WAIS02' and 'WAIS03'"),
 ])
 def test_bad_markerset(tmp_path, change, expected):
     doc = {**MARKERSET, "markers": [dict(m) for m in MARKERSET["markers"]], "colours": dict(MARKERSET["colours"])}

@@ -168,6 +168,11 @@ def test_markers_sit_on_skin_their_joint_carries(morph):
         left, right = positions[mine[0::2]], positions[mine[1::2]]
         assert (left[:, 0] > 0).all(), r.prefix
         np.testing.assert_allclose(right, left * np.array([-1.0, 1.0, 1.0]), atol=1e-9)
+        # ... and the markerset says so, both ways round (the solve pins the midline with them).
+        pairs = [(placement.labels[a], placement.labels[b]) for a, b in zip(mine[0::2], mine[1::2], strict=True)]
+        assert all(placement.mirrors[placement.labels.index(a)] == b for a, b in pairs), r.prefix
+        assert all(placement.mirrors[placement.labels.index(b)] == a for a, b in pairs), r.prefix
+    assert sum(m is not None for m in placement.mirrors) == 90 + 12
     assert {r.prefix for r in TORSO_REGIONS + ARM_SHOULDER_REGIONS if r.paired} == {"PELV", "WAIS", "ABDO", "CHST"}
 
 

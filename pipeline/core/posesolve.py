@@ -33,6 +33,9 @@ over the per-scan poses ``q``, the global kinematics ``k`` and the local marker 
    [-1, 1], then by the number of transforms each moves (per-scan DOFs) or that number times the
    number of scans (global DOFs).
 
+Markers painted in mirror pairs on the midline joints (``MarkerObservations.mirror_pairs``) add a residual
+that holds each pair's local positions near mirror images (``solve(mirror_weight=)``).
+
 Two minimisers of the same objective: ``"lm"`` (default), Levenberg-Marquardt whose normal
 equations exploit the block structure (each scan's rows touch only its own pose: the per-scan
 blocks are eliminated with a Schur complement, leaving a dense system in ``k`` and ``m`` only);
@@ -49,7 +52,7 @@ it vanishes at every minimum.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -67,10 +70,15 @@ Array = NDArray[np.float64]
 METHODS = ("lm", "lbfgsb", "lbfgsb-fd")
 ROBUST_LOSSES = ("soft_l1", "huber", "cauchy", "arctan")
 UNDERDETERMINED = ("error", "lock", "allow")
+MIRROR = np.diag([-1.0, 1.0, 1.0])
+"""The midline mirror in a midline joint's frame (x is the subject's left, as in the skeleton's mirrored pairs)."""
+NO_PAIRS = np.zeros((0, 2), dtype=np.int64)
 METRE_RANGE = 1.0
 """Metres per unit of a scaled translation DOF: a body fits in [-1, 1] m around its base."""
 RADIAN_RANGE = np.pi
 """Radians per unit of a scaled angle or rotation-vector DOF."""
+MIRROR_WEIGHT = 10.0
+"""The weight of each mirror pair's residual (:func:`solve`), as many marker observations' worth."""
 PRIOR_FLOOR = 0.01
 """The bone prior's weight never drops below this share of ``bone_prior`` in the re-centred rounds
 (:func:`solve`)."""
@@ -88,7 +96,8 @@ class MarkerObservations:
     ``scans (S)`` names, ``datasets (S)`` each scan's data set (a key of the skeleton's
     ``[locks]``), ``labels (M)`` marker labels, ``joints (M)`` the joint each marker rides on,
     ``positions (S, M, 3)`` float64 metres, NaN where a marker was not seen, ``reference`` the
-    index of the reference scan.
+    index of the reference scan. ``mirror_pairs``: ``(a, b)`` marker indices painted as mirror images of each
+    other across the midline, both on one midline joint (the markerset's ``mirror``).
     """
 
     scans: tuple[str, ...]
@@ -97,6 +106,7 @@ class MarkerObservations:
     joints: tuple[str, ...]
     positions: Array
     reference: int
+    mirror_pairs: tuple[tuple[int, int], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -227,6 +237,9 @@ class _Problem:
     prior_centre: Array  # (K,) where the bone prior pulls (the template's global parameters at first)
     prior_rows: Array  # (R, K) per metre: the bone prior's residual is prior_rows @ (glob - prior_centre)
     scan_groups: tuple[NDArray[np.int64], ...]  # scans that see the same markers (a data set's)
+    # (Q, 2) markers whose local positions mirror each other: residual sqrt(mirror_weight) (m_a - X m_b)
+    mirror_pairs: NDArray[np.int64] = field(default_factory=NO_PAIRS.copy)
+    mirror_weight: float = 0.0
 
 
 def _loss(name: str | None, z: Array) -> tuple[Array, Array]:
@@ -255,6 +268,7 @@ class _Terms:
     jacobian: kin.MarkerJacobian | None
     side: Array  # (G,) residuals besides the markers: the gauge, then the bone prior
     side_jacobian: Array  # (G, K)
+    mirror: Array  # (Q, 3) the mirror pairs' residuals, sqrt(weight) (m_a - X m_b), metres
 
 
 def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
@@ -274,8 +288,11 @@ def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
         side_jac = np.vstack([gauge_jac, problem.prior_rows])
     else:
         side, side_jac = np.zeros(0), np.zeros((0, problem.model.global_size))
-    cost = 0.5 * f2 * float(np.sum(np.where(problem.active, rho, 0.0))) + 0.5 * float(side @ side)
-    return _Terms(cost, residual, weight, jac, side, side_jac)
+    a, b = problem.mirror_pairs.T
+    mirror = np.sqrt(problem.mirror_weight) * (params.local[a] - params.local[b] @ MIRROR)
+    cost = 0.5 * f2 * float(np.sum(np.where(problem.active, rho, 0.0))) + 0.5 * float(side @ side) \
+        + 0.5 * float(np.sum(mirror * mirror))
+    return _Terms(cost, residual, weight, jac, side, side_jac, mirror)
 
 
 def _moved(problem: _Problem, params: Params, d_pose: Array, d_glob: Array, d_local: Array) -> Params:
@@ -309,8 +326,12 @@ def _gradient(problem: _Problem, terms: _Terms) -> tuple[Array, Array, Array]:
             * problem.global_scale
     else:
         g_glob = np.zeros(problem.model.global_size)
-    g_local = np.einsum("smij,smi->mj", jac.d_local, wr) * problem.local_scale
-    g_local = np.where(problem.marker_free[:, None], g_local, 0.0)
+    g_local = np.einsum("smij,smi->mj", jac.d_local, wr)
+    a, b = problem.mirror_pairs.T
+    root = np.sqrt(problem.mirror_weight)
+    np.add.at(g_local, a, root * terms.mirror)
+    np.add.at(g_local, b, -root * terms.mirror @ MIRROR)
+    g_local = np.where(problem.marker_free[:, None], g_local * problem.local_scale, 0.0)
     return g_pose, g_glob, g_local
 
 
@@ -384,8 +405,33 @@ def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
             v[k_count:, :k_count] = km.T
     w = np.concatenate(blocks_w, axis=2) if blocks_w else np.zeros((s_count, p, 0))
     g_shared = np.concatenate(grads) if grads else np.zeros(0)
+    _add_mirror_terms(problem, terms, free_m, k_count, v, g_shared)
     groups = tuple((scans, np.flatnonzero(np.any(w[scans] != 0.0, axis=(0, 1)))) for scans in problem.scan_groups)
     return _Normal(u, g_pose, w, v, g_shared, groups)
+
+
+def _add_mirror_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64], k_count: int, v: Array,
+                      g_shared: Array) -> None:
+    """Add the mirror pairs' rows to the shared normal equations ``v`` and ``g_shared`` (in place).
+
+    Each pair's residual ``sqrt(weight) (m_a - X m_b)`` couples two markers' local blocks and nothing else; a
+    marker that is not free contributes no column (its position is a constant of the row).
+    """
+    column = np.full(len(problem.marker_joint), -1)
+    column[free_m] = k_count + 3 * np.arange(free_m.size)
+    weight = problem.mirror_weight * problem.local_scale ** 2
+    root = np.sqrt(problem.mirror_weight) * problem.local_scale
+    for (a, b), r in zip(problem.mirror_pairs, terms.mirror, strict=True):
+        ca, cb = column[a], column[b]
+        if ca >= 0:
+            v[ca:ca + 3, ca:ca + 3] += weight * np.eye(3)
+            g_shared[ca:ca + 3] += root * r
+        if cb >= 0:
+            v[cb:cb + 3, cb:cb + 3] += weight * np.eye(3)
+            g_shared[cb:cb + 3] -= root * (MIRROR @ r)
+        if ca >= 0 and cb >= 0:
+            v[ca:ca + 3, cb:cb + 3] -= weight * MIRROR
+            v[cb:cb + 3, ca:ca + 3] -= weight * MIRROR
 
 
 def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float] | None:
@@ -704,6 +750,24 @@ def _validated(spec: SkeletonSpec, obs: MarkerObservations) -> tuple[Array, NDAr
     return np.where(seen[..., None], positions, 0.0), seen
 
 
+def _mirror_pairs(spec: SkeletonSpec, obs: MarkerObservations) -> NDArray[np.int64]:
+    """``obs.mirror_pairs`` as a ``(Q, 2)`` array, checked: two different markers on one midline joint (a joint
+    that is not one of a mirrored left/right pair), each in at most one pair."""
+    pairs = np.array(obs.mirror_pairs, dtype=np.int64).reshape(-1, 2)
+    sided = {j.name for j in spec.joints if j.mirror} | {j.mirror for j in spec.joints if j.mirror}
+    used: set[int] = set()
+    for a, b in pairs:
+        label_a, label_b = obs.labels[a], obs.labels[b]
+        if a == b or a in used or b in used:
+            raise InputError(f"marker '{label_a}'", f"mirror pair with '{label_b}': a marker is in one pair at most, "
+                                                    "and not its own mirror")
+        if obs.joints[a] != obs.joints[b] or obs.joints[a] in sided:
+            raise InputError(f"marker '{label_a}'", f"mirror pair with '{label_b}': both must ride on one midline "
+                                                    f"joint (got '{obs.joints[a]}' and '{obs.joints[b]}')")
+        used |= {int(a), int(b)}
+    return pairs
+
+
 def _pose_locks(model: KinematicModel, spec: SkeletonSpec, obs: MarkerObservations) -> NDArray[np.bool_]:
     """Free pose DOFs ``(S, P)``: data-set locks, and the reference scan's rotations (base included)."""
     free = np.ones((len(obs.scans), model.pose_size), dtype=bool)
@@ -750,8 +814,8 @@ def _underdetermined(model: KinematicModel, obs: MarkerObservations, seen: NDArr
 def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "lm", robust: str | None = None,
           *, robust_scale: float | None = None, outlier_threshold: float = 0.02, min_markers: int = 3,
           underdetermined: str = "error", bone_prior: float = 1.0, prior_rounds: int = 8,
-          prior_decay: float = 0.25, prior_tolerance: float = 1e-4, max_iterations: int | None = None,
-          max_seconds: float | None = None) -> SolveResult:
+          prior_decay: float = 0.25, prior_tolerance: float = 1e-4, mirror_weight: float = MIRROR_WEIGHT,
+          max_iterations: int | None = None, max_seconds: float | None = None) -> SolveResult:
     """Solve eq. 3 for kinematics, poses and local marker positions over all scans (§3.3).
 
     ``method``: ``"lm"`` (block-sparse Levenberg-Marquardt), ``"lbfgsb"`` (L-BFGS-B, analytic
@@ -778,12 +842,16 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     :data:`PRIOR_FLOOR` times ``bone_prior``), and the solve resumed, until no bone
     translation moves more than ``prior_tolerance`` metres in a round: the template's lengths
     steer the first solve out of a far start, the markers decide the answer (0 rounds: the
-    template's pull stays, 8 to 17 mm on the upper arm of the virtual subject). ``max_iterations`` per
+    template's pull stays, 8 to 17 mm on the upper arm of the virtual subject). ``mirror_weight``: each of
+    ``observations.mirror_pairs`` adds ``sqrt(mirror_weight) (m_a - diag(-1, 1, 1) m_b)`` to the objective (as
+    many observations' worth), which puts the midline where the paint is symmetric (0: the pairs are ignored;
+    docs/design.md). ``max_iterations`` per
     solve (default 200 for LM, 20000 for L-BFGS-B) and ``max_seconds`` (both solves together)
     bound the work; hitting either leaves ``converged`` false.
 
     InputErrors: no reference scan, a marker never seen, a marker on an unknown joint, a scan
-    whose data set has no locks, an underdetermined joint (see above).
+    whose data set has no locks, an underdetermined joint (see above), a mirror pair that is not two markers on
+    one midline joint.
     """
     start = time.perf_counter()
     if method not in METHODS:
@@ -794,6 +862,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         raise InputError("solve.underdetermined", f"expected one of {', '.join(UNDERDETERMINED)}")
     if (robust_scale is not None and not robust_scale > 0) or not outlier_threshold > 0:
         raise InputError("solve", "robust_scale and outlier_threshold must be positive metres")
+    if not mirror_weight >= 0:
+        raise InputError("solve.mirror_weight", f"must be zero or positive (got {mirror_weight})")
     observed, seen = _validated(spec, observations)
     obs = observations
     s_count, m_count = seen.shape
@@ -855,7 +925,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
                        True, pose_scale, np.where(is_translation, global_scale, 0.0), local_scale,
                        None, 1.0, glob.copy(),
                        np.diag(np.where(is_translation, bone_prior, 0.0))[is_translation],
-                       tuple(np.flatnonzero(np.array(obs.datasets) == d) for d in dict.fromkeys(obs.datasets)))
+                       tuple(np.flatnonzero(np.array(obs.datasets) == d) for d in dict.fromkeys(obs.datasets)),
+                       _mirror_pairs(spec, obs), mirror_weight)
     # The first solve only has to bring the poses near the valley; its slow tail (a flat valley
     # while m is held) is cut at a relative decrease of 1e-8 per iteration.
     params, it1, ok1 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-8)

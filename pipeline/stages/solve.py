@@ -68,11 +68,24 @@ def read_observations(session, layout):
     keep = np.flatnonzero(seen)
     unused = tuple(labels[m] for m in np.flatnonzero(~seen))
     reference = [s.name for s in session.scans].index(session.reference_scan)
+    kept = {labels[m]: i for i, m in enumerate(keep)}
     obs = MarkerObservations(
         scans=tuple(s.name for s in session.scans), datasets=tuple(s.dataset for s in session.scans),
         labels=tuple(labels[m] for m in keep), joints=tuple(session.markerset.markers[m].joint for m in keep),
-        positions=positions[:, keep], reference=reference)
+        positions=positions[:, keep], reference=reference,
+        mirror_pairs=tuple((kept[a], kept[b]) for a, b in session.markerset.mirror_pairs if a in kept and b in kept))
     return obs, unused
+
+
+def _asymmetry_mm(local: np.ndarray, pairs: tuple[tuple[int, int], ...]) -> float:
+    """RMS distance (mm) between each paired marker's local position ``(M, 3)`` and its mirror's mirror image: how
+    far from symmetric the solve left the pairs (0.0 without pairs)."""
+    from pipeline.core.posesolve import MIRROR
+
+    if not pairs:
+        return 0.0
+    a, b = np.array(pairs).T
+    return float(np.sqrt(np.mean(np.sum((local[a] - local[b] @ MIRROR) ** 2, axis=1))) * 1000)
 
 
 def _per_dataset(datasets: tuple[str, ...], residuals: np.ndarray) -> dict[str, float]:
@@ -121,6 +134,8 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
         "outliers": [f"{o.scan}:{o.label}:{o.distance * 1000:.1f}mm" for o in result.outliers],
         "underdetermined": [f"{s}:{j}" for s, j in result.underdetermined],
         "unused_markers": list(unused),
+        "mirror_pairs": len(obs.mirror_pairs),
+        "mirror_asymmetry_mm": _asymmetry_mm(result.local_markers.positions, obs.mirror_pairs),
     }
     # The rig carries the unscanned side's markers too, mirrored, for motion capture (docs/design.md).
     local = with_mirrored_twins(result.local_markers, spec)

@@ -92,7 +92,8 @@ class MarkerPlacement:
 
     ``triangle (M,) int64`` and ``barycentric (M, 3) float64`` locate each marker on the
     subject's triangles; ``labels``, ``joints``, ``colours`` (names) and ``sets`` (data sets
-    the marker is painted for) are per marker, in the same order.
+    the marker is painted for) are per marker, in the same order. ``mirrors``: the label of the marker painted at
+    each one's mirror image across the midline (a :attr:`Region.paired` region's), None for the others.
     """
 
     labels: tuple[str, ...]
@@ -101,6 +102,7 @@ class MarkerPlacement:
     sets: tuple[tuple[str, ...], ...]
     triangle: np.ndarray
     barycentric: np.ndarray
+    mirrors: tuple[str | None, ...] | None = None
 
     def positions(self, points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         """Marker positions ``(M, 3)`` on a surface with the subject's topology posed at ``points (V, 3)``."""
@@ -251,7 +253,7 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
     owner = np.argmax(np.array(shares), axis=0)
     joint_index = {joint: k for k, joint in enumerate(region_bones)}
 
-    labels, joints, sets, out_tri, out_bary = [], [], [], [], []
+    labels, joints, sets, out_tri, out_bary, mirrors = [], [], [], [], [], []
     taken = np.zeros((0, 3))
     for regions, painted in ((TORSO_REGIONS, ("torso",)), (ARM_SHOULDER_REGIONS, ("arm", "shoulder"))):
         for r in regions:
@@ -291,6 +293,8 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
                 placed = placed[:r.count]
             for k, (t, b) in enumerate(placed, start=1):
                 labels.append(f"{r.prefix}{k:02d}")
+                twin = k + 1 if k % 2 else k - 1  # left k (odd) and right k + 1 are one pair
+                mirrors.append(f"{r.prefix}{twin:02d}" if paired and twin <= len(placed) else None)
                 joints.append(r.joint)
                 sets.append(painted)
                 out_tri.append(t)
@@ -299,4 +303,5 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
     triangle = np.array(out_tri, dtype=np.int64)
     barycentric = np.array(out_bary, dtype=np.float64)
     colours = _assign_colours(np.einsum("mk,mkd->md", barycentric, rest_points[triangles[triangle]]))
-    return MarkerPlacement(tuple(labels), tuple(joints), tuple(colours), tuple(sets), triangle, barycentric)
+    return MarkerPlacement(tuple(labels), tuple(joints), tuple(colours), tuple(sets), triangle, barycentric,
+                           tuple(mirrors))

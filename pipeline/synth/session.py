@@ -218,13 +218,15 @@ def synthesize(root: str | os.PathLike[str], preset: str = "quick", seed: int = 
 
 
 def _write_markerset(path: Path, placement: MarkerPlacement, dot_radius: float) -> None:
+    mirrors = placement.mirrors or (None,) * len(placement.labels)
     doc = {
         "format": 1,
         "dot_radius_mm": round(dot_radius * 1000, 3),
         "colours": {name: list(rgb) for name, rgb in MARKER_COLOURS.items()},
         "markers": [{"label": lab, "colour": col, "joint": joint, "sets": list(sets)}
-                    for lab, col, joint, sets in zip(placement.labels, placement.colours, placement.joints,
-                                                     placement.sets, strict=True)],
+                    | ({"mirror": twin} if twin else {})
+                    for lab, col, joint, sets, twin in zip(placement.labels, placement.colours, placement.joints,
+                                                           placement.sets, mirrors, strict=True)],
     }
     header = "# Skin markers of the virtual subject (posable synth). Format: docs/file-formats.md\n"
     write_text_atomically(path, header + tomli_w.dumps(doc))
