@@ -214,7 +214,8 @@ class BodyData:
     metres; ``cage_faces (F, 4)``; UsdSkel influences ``joint_indices``/``joint_weights (C, K)``;
     ``point_mirror (C,)``, ``face_mirror (F,)``; ``face_datasets`` per face; ``point_names`` ``ring.point``;
     ``atlas_level``. ``examples``: the reference scan's among them (data set ``"reference"``). Markers (for
-    :meth:`PosableBody.solve_poses`, optional): ``marker_labels``, ``marker_joints``, ``local_markers (M, 3)``.
+    :meth:`PosableBody.solve_poses`, optional): ``marker_labels``, ``marker_joints``, ``local_markers (M, 3)``,
+    ``marker_blend (M,)`` (skin blend weights on each marker's parent joint; None: rigid markers).
     ``underdetermined``: ``(scan, joint)`` pairs the solve could not determine from the markers (its report).
     """
 
@@ -236,6 +237,7 @@ class BodyData:
     marker_labels: tuple[str, ...] = ()
     marker_joints: tuple[str, ...] = ()
     local_markers: Array = field(default_factory=lambda: np.zeros((0, 3)))
+    marker_blend: Array | None = None
     underdetermined: tuple[tuple[str, str], ...] = ()
 
     @property
@@ -304,7 +306,8 @@ def read_body_data(asset_dir: str | Path) -> BodyData:
         joint_weights=cage.joint_weights, point_mirror=cage.point_mirror, face_mirror=cage.face_mirror,
         face_datasets=cage.face_datasets, point_names=cage.point_names, atlas_level=cage.atlas_level,
         examples=tuple(examples), marker_labels=tuple(rig["marker_labels"]),
-        marker_joints=tuple(rig["marker_joints"]), local_markers=np.asarray(rig["local_markers"], dtype=np.float64),
+        marker_joints=tuple(rig["marker_joints"]),
+        local_markers=np.asarray(rig["local_markers"], dtype=np.float64), marker_blend=rig["marker_blend"],
         underdetermined=underdetermined_pairs(rig["report"].get("underdetermined", ())))
 
 
@@ -1588,7 +1591,7 @@ class PosableBody:
                 raise ValueError(f"labels: none of the {len(labels)} labels is a marker of the rig")
             pos = frames_in_order(labels, pos, d.marker_labels)
         spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(d.marker_labels, d.marker_joints, strict=True)))
-        local = LocalMarkers(d.marker_labels, d.marker_joints, d.local_markers)
+        local = LocalMarkers(d.marker_labels, d.marker_joints, d.local_markers, d.marker_blend)
         return solve_pose(spec, d.kinematics, local, pos)
 
 

@@ -179,9 +179,11 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from pipeline.stages import solve
     from pipeline.usd.skeleton import read_skeleton
 
-    layout, _ = _run_one_stage(args, "solve", solve.SolveConfig(method=args.method, robust=solve.loss_of(args.robust)))
+    config = solve.SolveConfig(method=args.method, robust=solve.loss_of(args.robust), markers=args.markers)
+    layout, _ = _run_one_stage(args, "solve", config)
     rig = read_skeleton(layout.skeleton_layer)["report"]
-    table = Table(title=f"solve ({rig.get('method')}, robust {rig.get('robust')})")
+    table = Table(title=f"solve ({rig.get('method')}, robust {rig.get('robust')}, {rig.get('markers', 'rigid')} "
+                        "markers)")
     for column in ("scan", "residual RMS (mm)"):
         table.add_column(column)
     for scan, value in rig.get("residual_scan_mm", {}).items():
@@ -385,6 +387,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robust", choices=("cauchy", "soft_l1", "huber", "arctan", "none"), default="cauchy",
                    help="the loss on each marker's distance, at the least-squares fit's RMS (default cauchy: "
                         "skin that lags its bone and mislabelled markers weigh less); none: plain least squares")
+    p.add_argument("--markers", choices=("blended", "rigid"), default="blended",
+                   help="blended (default): once the skeleton is solved with rigid markers, each marker's skin "
+                        "weight on its joint's parent too, for IK that follows the skin; rigid: the paper's markers")
     p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")
 
     p = add("evaluate", cmd_evaluate, "Measure an asset against a virtual session's ground truth.")

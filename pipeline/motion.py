@@ -67,7 +67,7 @@ def load_rig(skeleton_layer: str | os.PathLike[str]) -> Rig:
                           np.asarray(rig["axes"], dtype=np.float64)),
                np.asarray(rig["bind"][0][:3, 3], dtype=np.float64), spec,
                LocalMarkers(tuple(rig["marker_labels"]), tuple(rig["marker_joints"]),
-                            np.asarray(rig["local_markers"], dtype=np.float64)))
+                            np.asarray(rig["local_markers"], dtype=np.float64), rig["marker_blend"]))
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -72,6 +74,50 @@ def test_jacobian_matches_finite_differences_for_every_dof_kind(spec):
     step = np.zeros_like(params.pose)
     step[1] = 0.1
     np.testing.assert_array_equal(positions(pose=params.pose + step)[0], positions()[0])
+
+
+def test_blended_marker_jacobian_matches_finite_differences(spec):
+    """Skin-blended markers (a weight on the joint's parent): every block, the weights' own derivative too; weight
+    0 is the rigid marker and weight 1 rides rigidly on the parent at ``t_j + m``."""
+    model = kin.kinematic_model(spec)
+    rng = np.random.default_rng(11)
+    scans, markers = 2, 2 * model.joint_count
+    marker_joint = np.tile(np.arange(model.joint_count), 2)
+    rigid = _random_params(model, rng, scans, markers)
+    params = replace(rigid, blend=rng.uniform(0.0, 1.0, size=markers))
+    jac = kin.marker_jacobian(model, params, marker_joint)
+    np.testing.assert_allclose(jac.positions, kin.marker_positions(model, params, marker_joint), atol=1e-15)
+
+    def positions(**change):
+        return kin.marker_positions(model, replace(params, **change), marker_joint)
+
+    worst = 0.0
+    for k in range(model.pose_size):
+        step = np.zeros_like(params.pose)
+        step[:, k] = H
+        numeric = (positions(pose=params.pose + step) - positions(pose=params.pose - step)) / (2 * H)
+        worst = max(worst, _relative_error(numeric, jac.d_pose[..., k]))
+    for k in range(model.global_size):
+        step = np.zeros_like(params.glob)
+        step[k] = H
+        numeric = (positions(glob=params.glob + step) - positions(glob=params.glob - step)) / (2 * H)
+        worst = max(worst, _relative_error(numeric, jac.d_global[..., k]))
+    for c in range(3):
+        step = np.zeros_like(params.local)
+        step[:, c] = H  # each marker's position depends on its own local position only
+        numeric = (positions(local=params.local + step) - positions(local=params.local - step)) / (2 * H)
+        worst = max(worst, _relative_error(numeric, jac.d_local[..., c]))
+    numeric = (positions(blend=params.blend + H) - positions(blend=params.blend - H)) / (2 * H)
+    worst = max(worst, _relative_error(numeric, jac.d_blend))
+    assert worst < 1e-6, worst
+    np.testing.assert_allclose(positions(blend=np.zeros(markers)), kin.marker_positions(model, rigid, marker_joint),
+                               atol=1e-15)
+    # Weight 1: the marker rides on its parent, at its local position plus its joint's bone translation.
+    parent = np.where(model.parents[marker_joint] >= 0, model.parents[marker_joint], marker_joint)
+    on_parent = params.local + np.where(model.parents[marker_joint, None] >= 0,
+                                        kin.bone_translations(model, params.glob)[marker_joint], 0.0)
+    np.testing.assert_allclose(positions(blend=np.ones(markers)),
+                               kin.marker_positions(model, replace(rigid, local=on_parent), parent), atol=1e-12)
 
 
 def test_gauge_residual_jacobian(spec):

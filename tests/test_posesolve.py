@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from pipeline.core import kinematics as kin
-from pipeline.core.posesolve import MarkerObservations, solve, solve_pose
+from pipeline.core.posesolve import LocalMarkers, MarkerObservations, solve, solve_pose
 from pipeline.core.rotations import quat_from_axis_angle, quat_to_matrix
 from pipeline.errors import InputError
 from pipeline.skeleton import load_skeleton
@@ -35,6 +35,7 @@ class Truth:
     poses: kin.Poses
     local: np.ndarray
     model: kin.KinematicModel
+    blend: np.ndarray | None = None
 
 
 def _gauge_fixed(model: kin.KinematicModel, glob: np.ndarray) -> np.ndarray:
@@ -54,10 +55,12 @@ def _gauge_fixed(model: kin.KinematicModel, glob: np.ndarray) -> np.ndarray:
 
 
 def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder",) * 4 + ("torso",) * 3,
-           noise: float = 0.0, scale: float = 1.0, still: tuple[str, ...] = (), paired: bool = False) -> Truth:
+           noise: float = 0.0, scale: float = 1.0, still: tuple[str, ...] = (), paired: bool = False,
+           blend: dict[str, float] | None = None) -> Truth:
     """``scale``: the true bone translations are the template's times this (plus 1 cm noise); ``still``: joints
     that turn in no scan; ``paired``: the midline joints' markers painted in mirror pairs (the first two of a
-    joint, the next two, ...), declared in the observations."""
+    joint, the next two, ...), declared in the observations; ``blend``: joint -> the skin blend weight of its
+    markers on the joint's parent (:mod:`pipeline.core.kinematics`; None: rigid markers)."""
     spec = load_skeleton()
     model = kin.kinematic_model(spec)
     rng = np.random.default_rng(seed)
@@ -101,7 +104,8 @@ def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder"
             pairs += list(zip(mine[0:-1:2], mine[1::2], strict=False))
         for a, b in pairs:
             local[b] = local[a] * [-1.0, 1.0, 1.0]
-    params = kin.params_of(model, kinematics, poses, local)
+    weights = None if blend is None else np.array([blend.get(j, 0.0) for j in joints])
+    params = replace(kin.params_of(model, kinematics, poses, local), blend=weights)
     positions = kin.marker_positions(model, params, marker_joint)
     positions += rng.normal(scale=noise, size=positions.shape)
     torso = np.isin(joints, TORSO_JOINTS)
@@ -117,7 +121,7 @@ def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder"
     scans = tuple("reference" if d == "reference" else f"{d}_{s:02d}" for s, d in enumerate(datasets))
     obs = MarkerObservations(scans, datasets, tuple(f"M{m:02d}" for m in range(len(joints))), tuple(joints),
                              positions, 0, tuple(pairs))
-    return Truth(obs, kinematics, poses, local, model)
+    return Truth(obs, kinematics, poses, local, model, weights)
 
 
 @pytest.fixture(scope="module")
@@ -263,6 +267,51 @@ def test_mirror_pairs_pin_the_midline(spec):
     lbfgsb = solve(spec, obs, method="lbfgsb", prior_rounds=0)
     assert abs(lbfgsb.cost - pinned.cost) <= 1e-5 * pinned.cost
     np.testing.assert_allclose(lbfgsb.local_markers.positions, local, atol=2e-4)
+
+
+BLENDED = {"l_forearm": 0.4, "l_shoulder": 0.1, "abdomen": 0.3}
+"""Skin blend weights of the synthetic skin-like markers: a half-twisting forearm, a lagging shoulder cap, a
+chest that follows the waist by a share."""
+
+
+def test_ik_with_blended_markers_recovers_the_poses(spec):
+    """Markers that blend their joint's rotation with the parent's: IK with the true weights recovers new poses
+    exactly; the same markers taken as rigid leave millimetres."""
+    truth = _truth(seed=4, blend=BLENDED)
+    new = _truth(seed=5, datasets=("arm", "shoulder", "torso")).poses
+    params = replace(kin.params_of(truth.model, truth.kinematics, new, truth.local), blend=truth.blend)
+    marker_joint = np.array([truth.model.index(j) for j in truth.observations.joints])
+    frames = kin.marker_positions(truth.model, params, marker_joint)[1:]  # every marker seen; skip the neutral pose
+    expected = kin.poses_of(truth.model, params)
+    labels, joints = truth.observations.labels, truth.observations.joints
+    fit = solve_pose(spec, truth.kinematics, LocalMarkers(labels, joints, truth.local, truth.blend), frames)
+    assert np.all(fit.residual < 1e-9)
+    assert _same_rotations(fit.poses.rotations, expected.rotations[1:]) < 1e-6
+    np.testing.assert_allclose(fit.poses.base_translation, expected.base_translation[1:], atol=1e-6)
+    rigid = solve_pose(spec, truth.kinematics, LocalMarkers(labels, joints, truth.local), frames)
+    assert rigid.residual.mean() > 3e-3, rigid.residual  # measured 3.0-7.1 mm
+
+
+def test_blended_solve_keeps_the_rigid_skeleton_and_fits_the_skin(spec):
+    """``solve(blended=True)``: the skeleton is the rigid solve's (held while the weights are solved), the residual
+    falls to a fraction, the weights come out near the truth's and stay in [0, 1] (0 on the root's markers); on
+    rigid markers every weight stays at zero."""
+    truth = _truth(seed=4, blend=BLENDED)
+    rigid = solve(spec, truth.observations)
+    blended = solve(spec, truth.observations, blended=True)
+    assert rigid.local_markers.blend is None
+    np.testing.assert_array_equal(blended.kinematics.bone_translations, rigid.kinematics.bone_translations)
+    np.testing.assert_array_equal(blended.kinematics.axes, rigid.kinematics.axes)
+    assert blended.rms < 0.5 * rigid.rms, (blended.rms, rigid.rms)  # measured 1.3 against 3.6 mm
+    weights = blended.local_markers.blend
+    joints = np.array(truth.observations.joints)
+    assert weights.min() >= 0.0 and weights.max() <= 1.0 and (weights[joints == "base"] == 0.0).all()
+    # Measured medians: forearm 0.36, shoulder 0.06. The chest's are not recoverable and come out near 0: one weight
+    # shared by every marker of a joint whose rotation is free in those scans is only a smaller rotation of it.
+    for joint in ("l_forearm", "l_shoulder"):
+        assert abs(np.median(weights[joints == joint]) - BLENDED[joint]) < 0.06, (joint, weights[joints == joint])
+    exact = solve(spec, _truth().observations, blended=True)
+    assert exact.local_markers.blend.max() < 1e-5 and exact.rms < 1e-6
 
 
 def test_mirror_pairs_off_the_midline_are_input_errors(spec, exact):

@@ -22,6 +22,12 @@ natural form, quaternions ``(w, x, y, z)`` with ``w >= 0`` (:class:`Poses`), is 
 Frames: joint ``j``'s world frame is ``W_j = W_parent(j) Trans(t_j) Rot(L_j)`` with ``t_j`` its bone
 translation and ``L_j`` its local rotation; the base is ``Trans(base translation) Rot(base
 rotation)``. A marker on joint ``j`` with local position ``m`` is at ``c(m; q, k) = p_j + R_j m``.
+
+**Skin-blended markers** (an extension of the paper's model, docs/design.md): a marker may also carry a weight
+``w`` in [0, 1] on its joint's parent ``p``, as linear blend skinning between the two: ``c = (1 - w) (p_j + R_j
+m) + w (p_j + R_p m) = p_j + R_p ((1 - w) L_j + w I) m``, so skin that lags its joint's rotation by a share ``w``
+(the shoulder cap, a forearm's half-twisting skin) is modelled, not averaged into the joint centre. ``w = 0`` is the
+paper's rigid marker; :attr:`Params.blend` None means every marker is rigid.
 """
 
 from __future__ import annotations
@@ -229,13 +235,15 @@ class Params:
 
     ``pose (S, P)``: per-scan entries (metres, radians); ``glob (K,)``: global kinematics;
     ``local (M, 3)``: marker positions in their joints' frames, metres; ``chart (S, J, 3, 3)``: the
-    rotation each base/quaternion rotation vector is measured from (identity for other joints).
+    rotation each base/quaternion rotation vector is measured from (identity for other joints); ``blend (M,)``:
+    each marker's skin weight on its joint's parent (the module docstring; None: all rigid, 0 for the root's).
     """
 
     pose: Array
     glob: Array
     local: Array
     chart: Array
+    blend: Array | None = None
 
 
 def bone_translations(model: KinematicModel, glob: Array) -> Array:
@@ -291,9 +299,21 @@ def joint_frames(model: KinematicModel, params: Params) -> tuple[Array, Array]:
 
 
 def marker_positions(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64]) -> Array:
-    """Eq. 3's ``c(m_j; q_i, k)``: world positions ``(S, M, 3)`` of markers on joints ``marker_joint (M,)``."""
+    """Eq. 3's ``c(m_j; q_i, k)``: world positions ``(S, M, 3)`` of markers on joints ``marker_joint (M,)``
+    (skin-blended where ``params.blend`` says so)."""
     rot, origin = joint_frames(model, params)
-    return origin[:, marker_joint] + np.einsum("smij,mj->smi", rot[:, marker_joint], params.local)
+    rigid = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot[:, marker_joint], params.local)
+    if params.blend is None:
+        return rigid
+    carried = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot[:, _blend_parent(model, marker_joint)],
+                                                  params.local)
+    return rigid + params.blend[:, None] * (carried - rigid)
+
+
+def _blend_parent(model: KinematicModel, marker_joint: NDArray[np.int64]) -> NDArray[np.int64]:
+    """The joint whose rotation a blended marker's ``w`` share follows: its joint's parent (itself at the root)."""
+    parent = model.parents[marker_joint]
+    return np.where(parent >= 0, parent, marker_joint)
 
 
 @dataclass(frozen=True)
@@ -303,29 +323,48 @@ class MarkerJacobian:
     ``positions (S, M, 3)`` metres. ``d_pose (S, M, 3, P)``: with respect to scan ``s``'s own pose
     entries (a scan's markers depend on no other scan's pose). ``d_global (S, M, 3, K)``: with
     respect to the global kinematics. ``d_local (S, M, 3, 3)``: with respect to the marker's own
-    local position (no other marker's).
+    local position (no other marker's). ``d_blend (S, M, 3)``: with respect to the marker's own blend weight
+    (None when the markers are rigid, ``Params.blend`` None).
     """
 
     positions: Array
     d_pose: Array
     d_global: Array
     d_local: Array
+    d_blend: Array | None = None
 
 
 def marker_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64]) -> MarkerJacobian:
-    """Marker positions and their analytic derivatives with respect to ``q``, ``k`` and ``m``.
+    """Marker positions and their analytic derivatives with respect to ``q``, ``k``, ``m`` (and the blend weights).
 
     Rotation vectors (chart ``C``, vector ``w``): ``d c / d w_k = u_k x (c - p_j)`` with ``u_k``
     the ``k``-th column of ``R_j J_r(w)``. Angles: ``d c / d theta = (R_parent a) x (c - p_j)``.
     Translations: ``d c / d t_j = R_parent trans_map[j]`` for markers under ``j``. Axes, from
     Rodrigues' formula: ``d (R(a, theta) v) / d a = -sin(theta) [v]x + (1 - cos(theta)) (a v^T + (a.v) I)``.
+    A blended marker is ``(1 - w) c_rigid + w c_carried`` (:func:`marker_positions`); ``c_carried`` is moved by
+    everything that moves ``c_rigid`` except its own joint's rotation and axis, and ``d c / d w = c_carried -
+    c_rigid``.
     """
-    s_count, m_count = params.pose.shape[0], len(marker_joint)
     axes, d_axes = joint_axes(model, params.glob)
     rot, origin = joint_frames(model, params)
     rot_m = rot[:, marker_joint]
-    positions = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot_m, params.local)
+    rigid = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot_m, params.local)
+    d_pose, d_global = _chain_derivatives(model, params, rot, origin, axes, d_axes, marker_joint, rigid, True)
+    if params.blend is None:
+        return MarkerJacobian(rigid, d_pose, d_global, rot_m)
+    rot_p = rot[:, _blend_parent(model, marker_joint)]
+    carried = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot_p, params.local)
+    d_pose2, d_global2 = _chain_derivatives(model, params, rot, origin, axes, d_axes, marker_joint, carried, False)
+    w = params.blend[:, None, None]
+    return MarkerJacobian(rigid + params.blend[:, None] * (carried - rigid), d_pose + w * (d_pose2 - d_pose),
+                          d_global + w * (d_global2 - d_global), rot_m + w * (rot_p - rot_m), carried - rigid)
 
+
+def _chain_derivatives(model: KinematicModel, params: Params, rot: Array, origin: Array, axes: Array, d_axes: Array,
+                       marker_joint: NDArray[np.int64], positions: Array, own_rotation: bool) -> tuple[Array, Array]:
+    """``d_pose (S, M, 3, P)`` and ``d_global (S, M, 3, K)`` of points ``positions (S, M, 3)`` carried by the
+    chain above each marker's joint: by the joint's own rotation (and axis) too where ``own_rotation``."""
+    s_count, m_count = params.pose.shape[0], len(marker_joint)
     d_pose = np.zeros((s_count, m_count, 3, model.pose_size))
     d_pose[:, :, :, BASE_TRANSLATION] = np.eye(3)
     d_global = np.zeros((s_count, m_count, 3, model.global_size))
@@ -333,16 +372,19 @@ def marker_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray
         hit = np.flatnonzero(model.below[j, marker_joint])
         if hit.size == 0:
             continue
-        rel = positions[:, hit] - origin[:, j, None]  # (S, H, 3) marker relative to the joint, world axes
         parent = model.parents[j]
+        # The markers joint j's rotation moves (a blended marker's carried point follows its parent, not j; the
+        # root's markers have no parent, and their carried point is the rigid one).
+        turned = hit if own_rotation or parent < 0 else hit[marker_joint[hit] != j]
+        rel = positions[:, turned] - origin[:, j, None]  # (S, H, 3) marker relative to the joint, world axes
         o = model.rot_offset[j]
         if model.rot_size[j] == 3:
             u = rot[:, j] @ so3_right_jacobian(params.pose[:, o:o + 3])  # (S, 3, 3) columns: world axes
             cols = np.cross(np.swapaxes(u, 1, 2)[:, None, :, :], rel[:, :, None, :])  # (S, H, 3 dofs, 3)
-            d_pose[:, hit, :, o:o + 3] = np.swapaxes(cols, 2, 3)
+            d_pose[:, turned, :, o:o + 3] = np.swapaxes(cols, 2, 3)
         elif model.rot_size[j] == 1:
             u = rot[:, parent] @ axes[j]  # (S, 3)
-            d_pose[:, hit, :, o:o + 1] = np.cross(u[:, None, :], rel)[..., None]
+            d_pose[:, turned, :, o:o + 1] = np.cross(u[:, None, :], rel)[..., None]
         if model.trans_offset[j] >= 0:
             o = model.trans_offset[j]
             d_global[:, hit, :, o:o + 3] += (rot[:, parent] @ model.trans_map[j])[:, None]
@@ -353,8 +395,8 @@ def marker_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray
             a = axes[j]
             d_rot_v = (-np.sin(theta) * skew(v)
                        + (1.0 - np.cos(theta)) * (a[:, None] * v[:, :, None, :] + (v @ a)[..., None, None] * np.eye(3)))
-            d_global[:, hit, :, o:o + 2] += rot[:, parent][:, None] @ (d_rot_v @ d_axes[j])
-    return MarkerJacobian(positions, d_pose, d_global, rot_m)
+            d_global[:, turned, :, o:o + 2] += rot[:, parent][:, None] @ (d_rot_v @ d_axes[j])
+    return d_pose, d_global
 
 
 def gauge_residuals(model: KinematicModel, glob: Array) -> tuple[Array, Array]:

@@ -36,6 +36,11 @@ over the per-scan poses ``q``, the global kinematics ``k`` and the local marker 
 Markers painted in mirror pairs on the midline joints (``MarkerObservations.mirror_pairs``) add a residual
 that holds each pair's local positions near mirror images (``solve(mirror_weight=)``).
 
+Skin-blended markers (``solve(blended=True)``, beyond the paper): once the skeleton is solved with rigid markers,
+each marker's weight on its joint's parent (linear blend skinning between the two, :mod:`pipeline.core.kinematics`)
+is solved with the skeleton held, so IK follows skin that lags its bone; :func:`solve_pose` uses the weights of
+the ``LocalMarkers`` it is given.
+
 Two minimisers of the same objective: ``"lm"`` (default), Levenberg-Marquardt whose normal
 equations exploit the block structure (each scan's rows touch only its own pose: the per-scan
 blocks are eliminated with a Schur complement, leaving a dense system in ``k`` and ``m`` only);
@@ -77,6 +82,9 @@ METRE_RANGE = 1.0
 """Metres per unit of a scaled translation DOF: a body fits in [-1, 1] m around its base."""
 RADIAN_RANGE = np.pi
 """Radians per unit of a scaled angle or rotation-vector DOF."""
+BLEND_PRIOR = 0.01
+"""Metres of residual per unit of a marker's blend weight (:func:`solve` with ``blended``): a weak pull toward the
+rigid marker, so a weight the scans do not decide (a joint that never turns) stays at zero."""
 MIRROR_WEIGHT = 10.0
 """The weight of each mirror pair's residual (:func:`solve`), as many marker observations' worth."""
 PRIOR_FLOOR = 0.01
@@ -111,11 +119,14 @@ class MarkerObservations:
 
 @dataclass(frozen=True)
 class LocalMarkers:
-    """Each marker's position in its joint's frame: ``labels (M)``, ``joints (M)``, ``positions (M, 3)`` metres."""
+    """Each marker's position in its joint's frame: ``labels (M)``, ``joints (M)``, ``positions (M, 3)`` metres;
+    ``blend (M,)``: each marker's skin weight on its joint's parent (:mod:`pipeline.core.kinematics`; None: rigid
+    markers, the paper's)."""
 
     labels: tuple[str, ...]
     joints: tuple[str, ...]
     positions: Array
+    blend: Array | None = None
 
 
 def frames_in_order(labels: tuple[str, ...] | list[str], positions: Array, wanted: tuple[str, ...] | list[str]
@@ -148,9 +159,10 @@ def with_mirrored_twins(local: LocalMarkers, spec: SkeletonSpec) -> LocalMarkers
         return local
     index = np.array([m for m, _ in rows], dtype=np.int64)
     positions = np.asarray(local.positions, dtype=np.float64)
+    blend = None if local.blend is None else np.concatenate([local.blend, local.blend[index]])
     return LocalMarkers(local.labels + tuple(t for _, t in rows),
                         local.joints + tuple(twin_joint[local.joints[m]] for m, _ in rows),
-                        np.concatenate([positions, positions[index] * np.array(MIRROR_DIAGONAL)]))
+                        np.concatenate([positions, positions[index] * np.array(MIRROR_DIAGONAL)]), blend)
 
 
 @dataclass(frozen=True)
@@ -240,6 +252,10 @@ class _Problem:
     # (Q, 2) markers whose local positions mirror each other: residual sqrt(mirror_weight) (m_a - X m_b)
     mirror_pairs: NDArray[np.int64] = field(default_factory=NO_PAIRS.copy)
     mirror_weight: float = 0.0
+    # (M,) markers whose skin blend weight is solved (None: params.blend is held, and no blend columns);
+    # each weight w adds the residual blend_prior * w (metres), a weak pull toward the rigid marker.
+    blend_free: NDArray[np.bool_] | None = None
+    blend_prior: float = 0.0
 
 
 def _loss(name: str | None, z: Array) -> tuple[Array, Array]:
@@ -269,6 +285,7 @@ class _Terms:
     side: Array  # (G,) residuals besides the markers: the gauge, then the bone prior
     side_jacobian: Array  # (G, K)
     mirror: Array  # (Q, 3) the mirror pairs' residuals, sqrt(weight) (m_a - X m_b), metres
+    blend: Array | None  # (M,) the blend weights the terms were evaluated at
 
 
 def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
@@ -292,15 +309,27 @@ def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
     mirror = np.sqrt(problem.mirror_weight) * (params.local[a] - params.local[b] @ MIRROR)
     cost = 0.5 * f2 * float(np.sum(np.where(problem.active, rho, 0.0))) + 0.5 * float(side @ side) \
         + 0.5 * float(np.sum(mirror * mirror))
-    return _Terms(cost, residual, weight, jac, side, side_jac, mirror)
+    if problem.blend_free is not None and params.blend is not None:
+        cost += 0.5 * problem.blend_prior ** 2 * float(params.blend @ params.blend)
+    return _Terms(cost, residual, weight, jac, side, side_jac, mirror, params.blend)
+
+
+def _marker_width(problem: _Problem) -> int:
+    """Unknowns per free marker: its local position, and its blend weight where the weights are solved."""
+    return 3 if problem.blend_free is None else 4
 
 
 def _moved(problem: _Problem, params: Params, d_pose: Array, d_glob: Array, d_local: Array) -> Params:
-    """``params`` plus a step given in scaled units (locked DOFs do not move)."""
+    """``params`` plus a step given in scaled units (locked DOFs do not move); ``d_local (M, L)``: local positions,
+    then blend weights (:func:`_marker_width`), which stay in [0, 1]."""
     pose = params.pose + np.where(problem.pose_free, d_pose * problem.pose_scale, 0.0)
     glob = params.glob + (d_glob * problem.global_scale if problem.solve_globals else 0.0)
-    local = params.local + np.where(problem.marker_free[:, None], d_local * problem.local_scale, 0.0)
-    return Params(pose, glob, local, params.chart)
+    local = params.local + np.where(problem.marker_free[:, None], d_local[:, :3] * problem.local_scale, 0.0)
+    blend = params.blend
+    if problem.blend_free is not None and blend is not None:
+        free = problem.marker_free & problem.blend_free
+        blend = np.clip(blend + np.where(free, d_local[:, 3] * problem.local_scale, 0.0), 0.0, 1.0)
+    return Params(pose, glob, local, params.chart, blend)
 
 
 def _recentred(model: KinematicModel, params: Params) -> Params:
@@ -311,11 +340,12 @@ def _recentred(model: KinematicModel, params: Params) -> Params:
         o = model.rot_offset[j]
         chart[:, j] = chart[:, j] @ kin.so3_exp(pose[:, o:o + 3])
         pose[:, o:o + 3] = 0.0
-    return Params(pose, params.glob, params.local, chart)
+    return Params(pose, params.glob, params.local, chart, params.blend)
 
 
 def _gradient(problem: _Problem, terms: _Terms) -> tuple[Array, Array, Array]:
-    """Gradient of the cost in scaled units: per-scan ``(S, P)``, global ``(K,)``, local ``(M, 3)``."""
+    """Gradient of the cost in scaled units: per-scan ``(S, P)``, global ``(K,)``, local ``(M, L)``
+    (:func:`_marker_width`)."""
     jac = terms.jacobian
     assert jac is not None
     wr = terms.residual * terms.weight[..., None]
@@ -331,6 +361,9 @@ def _gradient(problem: _Problem, terms: _Terms) -> tuple[Array, Array, Array]:
     root = np.sqrt(problem.mirror_weight)
     np.add.at(g_local, a, root * terms.mirror)
     np.add.at(g_local, b, -root * terms.mirror @ MIRROR)
+    if problem.blend_free is not None:
+        g_blend = np.einsum("smi,smi->m", jac.d_blend, wr) + problem.blend_prior ** 2 * terms.blend
+        g_local = np.hstack([g_local, np.where(problem.blend_free, g_blend, 0.0)[:, None]])
     g_local = np.where(problem.marker_free[:, None], g_local * problem.local_scale, 0.0)
     return g_pose, g_glob, g_local
 
@@ -383,12 +416,19 @@ def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
         gj = terms.side_jacobian * problem.global_scale
         jk_flat = jk2.reshape(-1, k_count)
         grads.append(jk_flat.T @ r2.ravel() + gj.T @ terms.side)
+    width = _marker_width(problem)
     if free_m.size:
         jm = (jac.d_local * problem.local_scale * root)[:, free_m]  # (S, F, 3, 3)
+        if width == 4:  # the blend weights' column (zero where a weight is held)
+            jb = jac.d_blend[:, free_m] * np.where(problem.blend_free[free_m], problem.local_scale, 0.0)[:, None]
+            jm = np.concatenate([jm, (jb * root[:, free_m][..., 0])[..., None]], axis=3)  # (S, F, 3, 4)
         blocks_w.append(np.einsum("smip,smij->spmj", jq[:, free_m], jm, optimize=True)
-                        .reshape(s_count, p, 3 * free_m.size))
-        grads.append(np.einsum("smij,smi->mj", jm, rw[:, free_m]).ravel())
-    g_count = k_count + 3 * free_m.size
+                        .reshape(s_count, p, width * free_m.size))
+        g_m = np.einsum("smij,smi->mj", jm, rw[:, free_m])
+        if width == 4:
+            g_m[:, 3] += problem.blend_prior ** 2 * problem.local_scale * terms.blend[free_m]
+        grads.append(g_m.ravel())
+    g_count = k_count + width * free_m.size
     v = np.zeros((g_count, g_count))
     if k_count:
         v[:k_count, :k_count] = jk_flat.T @ jk_flat + gj.T @ gj
@@ -396,11 +436,15 @@ def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
         v[np.arange(k_count), np.arange(k_count)] += problem.global_scale == 0.0
     if free_m.size:
         mm = np.einsum("smij,smil->mjl", jm, jm)
+        if width == 4:
+            # The prior on each weight; a held weight's zero column gets an identity row (its step stays zero).
+            held = ~problem.blend_free[free_m]
+            mm[:, 3, 3] += np.where(held, 1.0, problem.blend_prior ** 2 * problem.local_scale ** 2)
         for i in range(free_m.size):
-            a = k_count + 3 * i
-            v[a:a + 3, a:a + 3] = mm[i]
+            a = k_count + width * i
+            v[a:a + width, a:a + width] = mm[i]
         if k_count:
-            km = np.einsum("smik,smij->kmj", jk[:, free_m], jm, optimize=True).reshape(k_count, 3 * free_m.size)
+            km = np.einsum("smik,smij->kmj", jk[:, free_m], jm, optimize=True).reshape(k_count, width * free_m.size)
             v[:k_count, k_count:] = km
             v[k_count:, :k_count] = km.T
     w = np.concatenate(blocks_w, axis=2) if blocks_w else np.zeros((s_count, p, 0))
@@ -418,7 +462,7 @@ def _add_mirror_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64
     marker that is not free contributes no column (its position is a constant of the row).
     """
     column = np.full(len(problem.marker_joint), -1)
-    column[free_m] = k_count + 3 * np.arange(free_m.size)
+    column[free_m] = k_count + _marker_width(problem) * np.arange(free_m.size)
     weight = problem.mirror_weight * problem.local_scale ** 2
     root = np.sqrt(problem.mirror_weight) * problem.local_scale
     for (a, b), r in zip(problem.mirror_pairs, terms.mirror, strict=True):
@@ -526,8 +570,9 @@ def _prior_directions(problem: _Problem, params: Params, translation: NDArray[np
 
 def _split_shared(problem: _Problem, d_shared: Array) -> tuple[Array, Array]:
     k_count = problem.model.global_size if problem.solve_globals else 0
-    d_local = np.zeros((len(problem.marker_joint), 3))
-    d_local[problem.marker_free] = d_shared[k_count:].reshape(-1, 3)
+    width = _marker_width(problem)
+    d_local = np.zeros((len(problem.marker_joint), width))
+    d_local[problem.marker_free] = d_shared[k_count:].reshape(-1, width)
     return (d_shared[:k_count] if k_count else np.zeros(problem.model.global_size)), d_local
 
 
@@ -583,7 +628,10 @@ def _lbfgsb(problem: _Problem, params: Params, max_iterations: int, deadline: fl
     ``numeric``. The objective is divided by its starting value so L-BFGS-B's tolerances, which
     are relative to max(|f|, 1), mean the same for any data."""
     free_pose = problem.pose_free
-    free_local = np.broadcast_to(problem.marker_free[:, None], params.local.shape)
+    free_local = np.broadcast_to(problem.marker_free[:, None], (len(problem.marker_joint), _marker_width(problem)))
+    if problem.blend_free is not None:
+        free_local = free_local.copy()
+        free_local[:, 3] &= problem.blend_free
     k_count = problem.model.global_size if problem.solve_globals else 0
     sizes = (int(free_pose.sum()), k_count, int(free_local.sum()))
 
@@ -592,7 +640,7 @@ def _lbfgsb(problem: _Problem, params: Params, max_iterations: int, deadline: fl
         d_pose[free_pose] = y[:sizes[0]]
         d_glob = np.zeros(problem.model.global_size)
         d_glob[:k_count] = y[sizes[0]:sizes[0] + k_count]
-        d_local = np.zeros_like(params.local)
+        d_local = np.zeros(free_local.shape)
         d_local[free_local] = y[sizes[0] + k_count:]
         return _moved(problem, params, d_pose, d_glob, d_local)
 
@@ -815,7 +863,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
           *, robust_scale: float | None = None, outlier_threshold: float = 0.02, min_markers: int = 3,
           underdetermined: str = "error", bone_prior: float = 1.0, prior_rounds: int = 8,
           prior_decay: float = 0.25, prior_tolerance: float = 1e-4, mirror_weight: float = MIRROR_WEIGHT,
-          max_iterations: int | None = None, max_seconds: float | None = None) -> SolveResult:
+          blended: bool = False, max_iterations: int | None = None, max_seconds: float | None = None
+          ) -> SolveResult:
     """Solve eq. 3 for kinematics, poses and local marker positions over all scans (§3.3).
 
     ``method``: ``"lm"`` (block-sparse Levenberg-Marquardt), ``"lbfgsb"`` (L-BFGS-B, analytic
@@ -845,7 +894,10 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     template's pull stays, 8 to 17 mm on the upper arm of the virtual subject). ``mirror_weight``: each of
     ``observations.mirror_pairs`` adds ``sqrt(mirror_weight) (m_a - diag(-1, 1, 1) m_b)`` to the objective (as
     many observations' worth), which puts the midline where the paint is symmetric (0: the pairs are ignored;
-    docs/design.md). ``max_iterations`` per
+    docs/design.md). ``blended``: after all that, with the kinematics held, solve each marker's skin weight on its
+    joint's parent (:mod:`pipeline.core.kinematics`; ``LocalMarkers.blend``) with the poses and local positions,
+    under the weak pull :data:`BLEND_PRIOR` toward rigid: the skeleton is the rigid model's, the markers follow
+    the skin better for IK (False: eq. 3's rigid markers throughout). ``max_iterations`` per
     solve (default 200 for LM, 20000 for L-BFGS-B) and ``max_seconds`` (both solves together)
     bound the work; hitting either leaves ``converged`` false.
 
@@ -971,6 +1023,15 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
             break
         decided_before = int(decided.sum())
 
+    # Step 5 (an extension, ``blended``): with the skeleton held, each marker's share of its joint's parent, with the
+    # poses and local positions. Solved with the bone translations free, the weights trade against the joint
+    # centres (measured: the shoulder centre 10-13 mm medial, the bones' spread past the prior's gate).
+    if blended:
+        params = replace(params, blend=np.zeros(m_count))
+        problem = replace(problem, solve_globals=False, blend_free=model.parents[marker_joint] >= 0,
+                          blend_prior=BLEND_PRIOR)
+        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=tail_ftol)
+        it2, ok2 = it2 + it3, ok2 and ok3
     # Report.
     final = _terms(problem, params, jacobian=False)
     distance = np.where(seen, np.linalg.norm(final.residual, axis=-1), np.nan)
@@ -985,7 +1046,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     return SolveResult(
         method=method, robust=robust, robust_scale=robust_scale if robust is not None else None, joints=names,
         scans=tuple(obs.scans), kinematics=kinematics, poses=poses,
-        local_markers=LocalMarkers(tuple(obs.labels), tuple(obs.joints), params.local.copy()),
+        local_markers=LocalMarkers(tuple(obs.labels), tuple(obs.joints), params.local.copy(),
+                                   None if params.blend is None else params.blend.copy()),
         frames=kin.frames(model.parents, kinematics, poses), residuals=distance, residual_scan=per_scan,
         residual_marker=per_marker, rms=float(np.sqrt(np.nanmean(distance ** 2))), outliers=tuple(outliers),
         underdetermined=tuple(flagged), iterations=it1 + it2, seconds=time.perf_counter() - start, cost=final.cost,
@@ -1029,6 +1091,7 @@ def solve_pose(spec: SkeletonSpec, kinematics: Kinematics, local_markers: LocalM
     rotating = frozenset(j.name for j in spec.joints if j.kind in ("quaternion", "axis") and j.name not in locks)
     model = kin.kinematic_model(spec, rotating=rotating, fixed=kinematics)
     local = np.asarray(local_markers.positions, dtype=np.float64)
+    blend = None if local_markers.blend is None else np.asarray(local_markers.blend, dtype=np.float64)
     if initial is None:
         start = Params(np.zeros((f_count, model.pose_size)), np.zeros(0), local,
                        np.broadcast_to(np.eye(3), (f_count, model.joint_count, 3, 3)).copy())
@@ -1058,8 +1121,8 @@ def solve_pose(spec: SkeletonSpec, kinematics: Kinematics, local_markers: LocalM
     pose_scale, _, _ = _scaling(model, f_count)
     problem = _Problem(model, marker_joint, observed, seen, pose_free, np.zeros(m_count, dtype=bool), False,
                        pose_scale, np.zeros(0), 1.0, None, 1.0, np.zeros(0), np.zeros(0), (np.arange(f_count),))
-    params, iterations, _ = _levenberg_marquardt(problem, Params(pose, np.zeros(0), local, chart), max_iterations,
-                                                 np.inf)
+    params, iterations, _ = _levenberg_marquardt(problem, Params(pose, np.zeros(0), local, chart, blend),
+                                                 max_iterations, np.inf)
     residual = np.linalg.norm(_terms(problem, params, jacobian=False).residual, axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
         rms = np.sqrt(np.sum(residual ** 2, axis=1) / seen.sum(axis=1))

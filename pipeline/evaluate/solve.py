@@ -68,13 +68,15 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
 
     spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(rig["marker_labels"], rig["marker_joints"], strict=True)))
     kinematics = Kinematics(rig["bone_translations"], rig["axes"])
-    local = LocalMarkers(tuple(rig["marker_labels"]), tuple(rig["marker_joints"]), rig["local_markers"])
+    local = LocalMarkers(tuple(rig["marker_labels"]), tuple(rig["marker_joints"]), rig["local_markers"],
+                         rig["marker_blend"])
     frames = _heldout_frames(truth_dir, index, local.labels)
     fit = solve_pose(spec, kinematics, local, frames)
     report = rig["report"]
     floor = rigid_floor(layout, session, truth_dir, true_joint, dict(zip(names, kinematics.bone_translations,
                                                                          strict=True)),
-                        dict(zip(names, kinematics.axes, strict=True)), loss_of(report.get("robust")))
+                        dict(zip(names, kinematics.axes, strict=True)), loss_of(report.get("robust")),
+                        blended=report.get("markers") == "blended")
     return {
         "residual_rms_mm": float(report.get("rms_mm", np.nan)),
         "residual_dataset_mm": {k: float(v) for k, v in report.get("residual_dataset_mm", {}).items()},
@@ -112,8 +114,8 @@ def _heldout_frames(truth_dir: Path, index: dict[str, Any], labels: tuple[str, .
 
 
 def rigid_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joint: dict[str, np.ndarray],
-                translations: dict[str, np.ndarray], axes: dict[str, np.ndarray], robust: str | None = None
-                ) -> dict[str, Any]:
+                translations: dict[str, np.ndarray], axes: dict[str, np.ndarray], robust: str | None = None,
+                blended: bool = False) -> dict[str, Any]:
     """The best fit of the solve's own observations with the arm's true joint centres held fixed.
 
     The skeleton template with the bone translations between the joints of :data:`TRUE_CENTRES`
@@ -121,8 +123,8 @@ def rigid_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joi
     place on the torso, the axes, every pose and every local marker position solved as the solve
     stage does, starting from the solved ``translations`` and ``axes`` (joint -> (3,), so the fit
     finds the minimum next to the solve's, not another one). What is left is what rigid segments
-    cannot follow of the skin: no skeleton the solve could find does much better. ``robust``: the solve's loss
-    (the rig's report), so that both fits weigh the same markers alike.
+    cannot follow of the skin: no skeleton the solve could find does much better. ``robust`` and ``blended``: the
+    solve's loss and marker model (the rig's report), so that both fits weigh and move the same markers alike.
     ``residual_rms_mm`` and ``residual_dataset_mm`` as the solve's; ``heldout_ik_rms_mm``: IK with
     this fit's kinematics and local markers.
     """
@@ -149,7 +151,7 @@ def rigid_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joi
             joint = dataclasses.replace(joint, translation=tuple(float(x) for x in t), translation_fixed=True)
         joints.append(joint)
     pinned = dataclasses.replace(spec, joints=tuple(joints))
-    result = solve(pinned, obs, robust=robust, underdetermined="allow")
+    result = solve(pinned, obs, robust=robust, underdetermined="allow", blended=blended)
     local = with_mirrored_twins(result.local_markers, pinned)
     frames = _heldout_frames(truth_dir, truth_index(truth_dir), local.labels)
     fit = solve_pose(pinned, result.kinematics, local, frames)

@@ -20,19 +20,23 @@ from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
 from pipeline.templates import joint_path
 
 NAME = "solve"
+MARKER_MODELS = ("blended", "rigid")
 
 
 @dataclass(frozen=True)
 class SolveConfig:
-    """The solve stage's options (``posable solve --method --robust``)."""
+    """The solve stage's options (``posable solve --method --robust --markers``)."""
 
     method: str = "lm"
     # Cauchy at the least-squares fit's RMS: skin that lags its bone in a scan's extreme pose weighs less, which
     # moves the joint centres toward the true ones (docs/solve-accuracy.md, session 6).
     robust: str | None = "cauchy"
+    # "blended": the skeleton from rigid markers, then each marker's skin weight on its joint's parent with the
+    # skeleton held (docs/design.md, session 7); "rigid": the paper's markers only.
+    markers: str = "blended"
 
     def as_dict(self) -> dict:
-        return {"method": self.method, "robust": self.robust}
+        return {"method": self.method, "robust": self.robust, "markers": self.markers}
 
 
 def loss_of(name: str | None) -> str | None:
@@ -77,6 +81,15 @@ def read_observations(session, layout):
     return obs, unused
 
 
+def _blend_by_joint(local) -> dict[str, list[float]]:
+    """Per joint, the median and the largest skin blend weight of its markers (empty for rigid markers)."""
+    if local.blend is None:
+        return {}
+    joints = np.array(local.joints)
+    return {j: [float(np.median(local.blend[joints == j])), float(local.blend[joints == j].max())]
+            for j in dict.fromkeys(local.joints)}
+
+
 def _asymmetry_mm(local: np.ndarray, pairs: tuple[tuple[int, int], ...]) -> float:
     """RMS distance (mm) between each paired marker's local position ``(M, 3)`` and its mirror's mirror image: how
     far from symmetric the solve left the pairs (0.0 without pairs)."""
@@ -118,12 +131,16 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
     spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(obs.labels, obs.joints, strict=True)))
     # "allow": a joint with too few markers in a scan is still solved (damped toward its rigid fit);
     # locking it at zero breaks scans where it is bent but nearly hidden (a bent elbow, the hand).
-    result = solve(spec, obs, method=config.method, robust=config.robust, underdetermined="allow")
+    if config.markers not in MARKER_MODELS:
+        raise InputError("solve.markers", f"unknown marker model '{config.markers}' "
+                                          f"(known: {', '.join(MARKER_MODELS)})")
+    result = solve(spec, obs, method=config.method, robust=config.robust, underdetermined="allow",
+                   blended=config.markers == "blended")
 
     names = list(spec.names)  # the solver's joint order: the template's, parents first
     parents = [names.index(j.parent) if j.parent else -1 for j in spec.joints]
     report = {
-        "method": result.method, "robust": result.robust or "none",
+        "method": result.method, "robust": result.robust or "none", "markers": config.markers,
         "robust_scale_mm": float(result.robust_scale * 1000) if result.robust_scale is not None else 0.0,
         "rms_mm": float(result.rms * 1000),
         "iterations": int(result.iterations), "seconds": float(result.seconds), "converged": bool(result.converged),
@@ -136,6 +153,7 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
         "unused_markers": list(unused),
         "mirror_pairs": len(obs.mirror_pairs),
         "mirror_asymmetry_mm": _asymmetry_mm(result.local_markers.positions, obs.mirror_pairs),
+        "blend_by_joint": _blend_by_joint(result.local_markers),
     }
     # The rig carries the unscanned side's markers too, mirrored, for motion capture (docs/design.md).
     local = with_mirrored_twins(result.local_markers, spec)
@@ -143,7 +161,7 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
     stage = skeleton_stage(
         [joint_path(spec.joints, n) for n in names], parents, result.scans, obs.reference, result.frames,
         result.kinematics.bone_translations, result.kinematics.axes, result.poses.base_translation,
-        result.poses.rotations, result.poses.angles, local.labels, local.joints, local.positions, report)
+        result.poses.rotations, result.poses.angles, local.labels, local.joints, local.positions, report, local.blend)
     save_stage_atomically(stage, layout.skeleton_layer, prov)
     return StageReport(NAME, "ran", f"{len(result.scans)} scans, {len(obs.labels)} markers: residual RMS "
                                     f"{result.rms * 1000:.2f} mm, {result.iterations} iterations, "

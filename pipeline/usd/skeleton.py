@@ -56,12 +56,13 @@ def skeleton_stage(joint_paths: Sequence[str], parents: Sequence[int], scans: Se
                    frames: np.ndarray, bone_translations: np.ndarray, axes: np.ndarray,
                    base_translation: np.ndarray, rotations: np.ndarray, angles: np.ndarray,
                    marker_labels: Sequence[str], marker_joints: Sequence[str], local_markers: np.ndarray,
-                   report: dict[str, Any]) -> Any:
+                   report: dict[str, Any], marker_blend: np.ndarray | None = None) -> Any:
     """An in-memory stage holding the solved rig.
 
     ``frames (S, J, 4, 4)`` world frames of every joint in every scan (column-vector
     convention, metres); ``bone_translations``/``axes (J, 3)``; ``base_translation (S, 3)``,
-    ``rotations (S, J, 4)`` (w, x, y, z), ``angles (S, J)`` radians; ``local_markers (M, 3)``.
+    ``rotations (S, J, 4)`` (w, x, y, z), ``angles (S, J)`` radians; ``local_markers (M, 3)``;
+    ``marker_blend (M,)`` each marker's skin weight on its joint's parent (None: rigid markers, no attribute).
     """
     from pxr import Gf, Sdf, UsdSkel, Vt
 
@@ -82,6 +83,9 @@ def skeleton_stage(joint_paths: Sequence[str], parents: Sequence[int], scans: Se
         Vt.TokenArray(list(marker_joints)))
     prim.CreateAttribute("posable:markers:positions", Sdf.ValueTypeNames.Point3dArray, custom=True).Set(
         Vt.Vec3dArray.FromNumpy(np.ascontiguousarray(local_markers, dtype=np.float64)))
+    if marker_blend is not None:
+        prim.CreateAttribute("posable:markers:blend", Sdf.ValueTypeNames.DoubleArray, custom=True).Set(
+            Vt.DoubleArray(np.asarray(marker_blend, dtype=np.float64).tolist()))
     prim.SetCustomDataByKey("posable:solve", _typed(report))
 
     UsdSkel.BindingAPI.Apply(prim)
@@ -110,9 +114,16 @@ def skeleton_stage(joint_paths: Sequence[str], parents: Sequence[int], scans: Se
     return stage
 
 
+def _optional_array(prim: Any, name: str) -> np.ndarray | None:
+    attribute = prim.GetAttribute(name)
+    value = attribute.Get() if attribute else None
+    return None if value is None else np.asarray(value, dtype=np.float64)
+
+
 def read_skeleton(path: str | Path) -> dict[str, Any]:
-    """The solved rig as arrays: joint paths, kinematics, local markers, and per scan its pose and
-    ``frames (J, 4, 4)`` (world frames, column-vector convention, double precision)."""
+    """The solved rig as arrays: joint paths, kinematics, local markers (``marker_blend (M,)``: their skin blend
+    weights, None for a rig of rigid markers), and per scan its pose and ``frames (J, 4, 4)`` (world frames,
+    column-vector convention, double precision)."""
     from pxr import Usd, UsdSkel
 
     stage = Usd.Stage.Open(str(path))
@@ -125,6 +136,7 @@ def read_skeleton(path: str | Path) -> dict[str, Any]:
         "marker_labels": [str(t) for t in prim.GetAttribute("posable:markers:labels").Get()],
         "marker_joints": [str(t) for t in prim.GetAttribute("posable:markers:joints").Get()],
         "local_markers": np.asarray(prim.GetAttribute("posable:markers:positions").Get()),
+        "marker_blend": _optional_array(prim, "posable:markers:blend"),
         "report": dict(prim.GetCustomDataByKey("posable:solve") or {}),
         "bind": np.array([np.array(m).T for m in skel.GetBindTransformsAttr().Get()]),
         "scans": {},
