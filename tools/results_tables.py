@@ -47,7 +47,7 @@ def figure_rows(m: dict[str, Any]) -> dict[str, str]:
                                          f"({_get(m, 'markers.wrong_labels')})",
         "labelled / doubtful / unlabelled dots": f"{_get(m, 'markers.labelled')} / {_get(m, 'markers.doubtful')} / "
                                                  f"{_get(m, 'markers.unlabelled')}",
-        "solve residual RMS (rigid floor) (mm)": f"{_f(s.get('residual_rms_mm'))} "
+        "solve residual RMS (floor at the true centres) (mm)": f"{_f(s.get('residual_rms_mm'))} "
                                                  f"({_f(_get(s, 'floor.residual_rms_mm'))}: "
                                                  f"{_f(s.get('residual_vs_floor'))}x)",
         "bone length error: upper arm / forearm / shoulder width (%)":

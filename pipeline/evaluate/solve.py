@@ -165,7 +165,7 @@ def rigid_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joi
 
 def rows(s: dict[str, Any]) -> list[tuple[str, str]]:
     return [("solve residual RMS (mm)", f"{s['residual_rms_mm']:.2f}"),
-            ("solve residual, rigid floor (mm)", f"{s['floor']['residual_rms_mm']:.2f} "
+            ("solve residual, floor at the true centres (mm)", f"{s['floor']['residual_rms_mm']:.2f} "
                                                  f"(x{s['residual_vs_floor']:.2f})"),
             ("bone length error mean / max (mm)",
              f"{s['bone_length_error_mm']['mean']:.2f} / {s['bone_length_error_mm']['max']:.2f}"),
