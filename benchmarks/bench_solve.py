@@ -3,14 +3,15 @@
 ``run(session_dir)`` solves a virtual session's true visible marker positions (``truth/``; markers
 never seen are left out) three ways, in one process on the same machine: ``lm`` (the default),
 ``lbfgsb`` (L-BFGS-B with the analytic gradient, the paper's method) and ``lbfgsb-fd`` (L-BFGS-B
-with finite-difference gradients, cut off after ``fd_seconds``), and ``lm_cauchy``, LM with the solve
-stage's default loss (Cauchy at the least-squares RMS, which refines the least-squares fit).
+with finite-difference gradients, cut off after ``fd_seconds``), ``lm_cauchy``, LM with the solve
+stage's default loss (Cauchy at the least-squares RMS, which refines the least-squares fit), and ``lm_stage``, the
+stage's whole default solve (that loss, the markerset's mirror pairs, and the skin blend weights solved last).
 Keys ``solve.lm.seconds``,
 ``solve.lbfgsb.seconds`` and ``solve.speedup_vs_lbfgsb`` are the project's stable ones
 (ARCHITECTURE §5); ``solve.lbfgsb.cost_ratio`` is L-BFGS-B's final cost over LM's (>= 1: LM got
 at least as low).
 
-    python -m benchmarks.bench_solve SESSION [--fd-seconds 120] [--lbfgsb-seconds S] [--json OUT]
+    python -m benchmarks.bench_solve SESSION [--fd-seconds 120] [--lbfgsb-seconds S] [--lm-only] [--json OUT]
 """
 
 from __future__ import annotations
@@ -29,13 +30,15 @@ from pipeline.core.posesolve import MarkerObservations, SolveResult, solve
 from pipeline.skeleton import load_skeleton
 
 
-def truth_observations(session_dir: str | os.PathLike[str]) -> MarkerObservations:
+def truth_observations(session_dir: str | os.PathLike[str], pairs: bool = False) -> MarkerObservations:
     """The true positions of the markers visible in each scan of a virtual session (NaN elsewhere),
-    reference scan first; markers never visible are dropped (the solve rejects them)."""
+    reference scan first; markers never visible are dropped (the solve rejects them). ``pairs``: with the
+    markerset's mirror pairs."""
     root = Path(session_dir)
     truth = json.loads((root / "truth" / "truth.json").read_text())
     with open(root / "markerset.toml", "rb") as handle:
-        joint_of = {m["label"]: m["joint"] for m in tomllib.load(handle)["markers"]}
+        markers = tomllib.load(handle)["markers"]
+    joint_of = {m["label"]: m["joint"] for m in markers}
     scans = ["reference", *(s for s in truth["scans"] if s != "reference")]
     positions = []
     for scan in scans:
@@ -44,8 +47,12 @@ def truth_observations(session_dir: str | os.PathLike[str]) -> MarkerObservation
     stacked = np.array(positions)
     keep = np.isfinite(stacked[..., 0]).any(axis=0)
     labels = tuple(label for label, k in zip(truth["marker_labels"], keep, strict=True) if k)
+    index = {label: m for m, label in enumerate(labels)}
+    mirrored = tuple(sorted((index[m["label"]], index[m["mirror"]]) for m in markers
+                            if pairs and m.get("mirror") and m["label"] < m["mirror"]
+                            and m["label"] in index and m["mirror"] in index))
     return MarkerObservations(tuple(scans), tuple(truth["scans"][s]["dataset"] for s in scans), labels,
-                              tuple(joint_of[label] for label in labels), stacked[:, keep], 0)
+                              tuple(joint_of[label] for label in labels), stacked[:, keep], 0, mirrored)
 
 
 def _figures(prefix: str, result: SolveResult) -> dict[str, Any]:
@@ -55,27 +62,33 @@ def _figures(prefix: str, result: SolveResult) -> dict[str, Any]:
 
 
 def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
-        lbfgsb_seconds: float | None = None) -> dict[str, Any]:
+        lbfgsb_seconds: float | None = None, lm_only: bool = False) -> dict[str, Any]:
     """Time the three minimisers on one session; returns the figures (seconds, residuals, ratios).
 
     ``lbfgsb_seconds`` cuts L-BFGS-B off (None: run to convergence, about 6 minutes on the quick
     session on 2 cores); a cut-off run reports ``converged`` false, and its speedup is a lower bound.
+    ``lm_only``: the LM solves alone (``lm``, ``lm_cauchy``, ``lm_stage``), without the L-BFGS-B baselines.
     """
     obs = truth_observations(session_dir)
     spec = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
     # Scans where the hand is nearly hidden are solved anyway, as the solve stage does.
     lm = solve(spec, obs, method="lm", underdetermined="allow")
     lm_cauchy = solve(spec, obs, method="lm", robust="cauchy", underdetermined="allow")
-    lbfgsb = solve(spec, obs, method="lbfgsb", underdetermined="allow", max_seconds=lbfgsb_seconds)
-    fd = solve(spec, obs, method="lbfgsb-fd", underdetermined="allow", max_seconds=fd_seconds)
+    lm_stage = solve(spec, truth_observations(session_dir, pairs=True), method="lm", robust="cauchy",
+                     underdetermined="allow", blended=True)
     out: dict[str, Any] = {
         "solve.session": str(Path(session_dir).resolve()), "solve.scans": len(obs.scans),
         "solve.markers": len(obs.labels), "solve.observations": int(np.isfinite(obs.positions[..., 0]).sum()),
         "solve.machine": f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPUs".strip(),
     }
-    out |= _figures("solve.lm", lm) | _figures("solve.lbfgsb", lbfgsb) | _figures("solve.lbfgsb_fd", fd)
-    out |= _figures("solve.lm_cauchy", lm_cauchy)
+    out |= _figures("solve.lm", lm) | _figures("solve.lm_cauchy", lm_cauchy) | _figures("solve.lm_stage", lm_stage)
     out["solve.lm_cauchy.seconds_vs_lm"] = round(lm_cauchy.seconds / lm.seconds, 2)
+    out["solve.lm_stage.seconds_vs_lm"] = round(lm_stage.seconds / lm.seconds, 2)
+    if lm_only:
+        return out
+    lbfgsb = solve(spec, obs, method="lbfgsb", underdetermined="allow", max_seconds=lbfgsb_seconds)
+    fd = solve(spec, obs, method="lbfgsb-fd", underdetermined="allow", max_seconds=fd_seconds)
+    out |= _figures("solve.lbfgsb", lbfgsb) | _figures("solve.lbfgsb_fd", fd)
     out["solve.speedup_vs_lbfgsb"] = round(lbfgsb.seconds / lm.seconds, 2)
     out["solve.lbfgsb.cost_ratio"] = lbfgsb.cost / lm.cost
     out["solve.speedup_vs_lbfgsb_fd"] = round(fd.seconds / lm.seconds, 2)  # a lower bound when fd was cut off
@@ -88,9 +101,10 @@ def main() -> None:
     parser.add_argument("session")
     parser.add_argument("--fd-seconds", type=float, default=120.0)
     parser.add_argument("--lbfgsb-seconds", type=float, default=None)
+    parser.add_argument("--lm-only", action="store_true", help="the LM solves alone, without the L-BFGS-B baselines")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    figures = run(args.session, args.fd_seconds, args.lbfgsb_seconds)
+    figures = run(args.session, args.fd_seconds, args.lbfgsb_seconds, args.lm_only)
     text = json.dumps(figures, indent=1)
     if args.json:
         args.json.write_text(text + "\n")
