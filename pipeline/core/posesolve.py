@@ -190,7 +190,8 @@ class SolveResult:
     ``robust_scale``: the robust loss's scale (metres) as used, None for least squares. ``iterations``: every
     solve together;
     ``seconds``: wall time; ``cost``: the objective's final value (half eq. 3's sum, robust loss
-    applied, plus the gauge and bone-prior terms);
+    applied, plus the mirror pairs' and the gauge and bone-prior terms; after the ``blended`` step, whose
+    kinematics are held, the blend prior's instead of the gauge's and the bone prior's);
     ``converged``: every solve met its tolerances (not its iteration or time limits).
     """
 

@@ -47,7 +47,7 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     and ``bone_length_error_pct`` {``max``} over :data:`BONES` in the reference pose;
     ``bones`` per bone (solved, true, error, mm); ``heldout_ik_rms_mm``: RMS distance between the
     true markers of each held-out pose and the markers of the pose IK finds for them (fixed
-    kinematics); ``residual_dataset_mm`` per data set; ``floor`` (:func:`rigid_floor`) and
+    kinematics); ``residual_dataset_mm`` per data set; ``floor`` (:func:`true_centre_floor`) and
     ``residual_vs_floor``, the residual over the floor's; ``seconds``, ``method``.
     """
     from pipeline.core.kinematics import Kinematics
@@ -73,10 +73,10 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     frames = _heldout_frames(truth_dir, index, local.labels)
     fit = solve_pose(spec, kinematics, local, frames)
     report = rig["report"]
-    floor = rigid_floor(layout, session, truth_dir, true_joint, dict(zip(names, kinematics.bone_translations,
-                                                                         strict=True)),
-                        dict(zip(names, kinematics.axes, strict=True)), loss_of(report.get("robust")),
-                        blended=report.get("markers") == "blended")
+    floor = true_centre_floor(layout, session, truth_dir, true_joint,
+                              dict(zip(names, kinematics.bone_translations, strict=True)),
+                              dict(zip(names, kinematics.axes, strict=True)), loss_of(report.get("robust")),
+                              blended=report.get("markers") == "blended")
     return {
         "residual_rms_mm": float(report.get("rms_mm", np.nan)),
         "residual_dataset_mm": {k: float(v) for k, v in report.get("residual_dataset_mm", {}).items()},
@@ -113,16 +113,16 @@ def _heldout_frames(truth_dir: Path, index: dict[str, Any], labels: tuple[str, .
     return frames_in_order(mocap_marker_labels(index), frames, labels)
 
 
-def rigid_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joint: dict[str, np.ndarray],
-                translations: dict[str, np.ndarray], axes: dict[str, np.ndarray], robust: str | None = None,
-                blended: bool = False) -> dict[str, Any]:
+def true_centre_floor(layout: AssetLayout, session: Session, truth_dir: Path, true_joint: dict[str, np.ndarray],
+                      translations: dict[str, np.ndarray], axes: dict[str, np.ndarray], robust: str | None = None,
+                      blended: bool = False) -> dict[str, Any]:
     """The best fit of the solve's own observations with the arm's true joint centres held fixed.
 
     The skeleton template with the bone translations between the joints of :data:`TRUE_CENTRES`
     set to the true centres (reference pose) and fixed; the torso's translations, the clavicle's
     place on the torso, the axes, every pose and every local marker position solved as the solve
     stage does, starting from the solved ``translations`` and ``axes`` (joint -> (3,), so the fit
-    finds the minimum next to the solve's, not another one). What is left is what rigid segments
+    finds the minimum next to the solve's, not another one). What is left is what the model's segments
     cannot follow of the skin: no skeleton the solve could find does much better. ``robust`` and ``blended``: the
     solve's loss and marker model (the rig's report), so that both fits weigh and move the same markers alike.
     ``residual_rms_mm`` and ``residual_dataset_mm`` as the solve's; ``heldout_ik_rms_mm``: IK with
