@@ -192,6 +192,13 @@ def cmd_solve(args: argparse.Namespace) -> int:
     console.print(f"overall RMS {rig.get('rms_mm', float('nan')):.2f} mm, {rig.get('iterations')} iterations, "
                   f"{rig.get('seconds', 0):.1f} s; outliers: {', '.join(rig.get('outliers', [])) or 'none'}; "
                   f"unused markers: {', '.join(rig.get('unused_markers', [])) or 'none'}")
+    blend = rig.get("blend_by_joint", {})
+    if blend:
+        console.print("skin blend weights on the parent joint, median (largest): "
+                      + ", ".join(f"{j} {v[0]:.2f} ({v[1]:.2f})" for j, v in blend.items()))
+    if rig.get("mirror_pairs"):
+        console.print(f"mirror pairs: {rig['mirror_pairs']}, "
+                      f"asymmetry RMS {rig.get('mirror_asymmetry_mm', 0.0):.2f} mm")
     return 0
 
 

@@ -485,6 +485,9 @@ def _solve(ctx: _Context) -> str:
     datasets = {s.name: s.dataset for s in ctx.session.scans} if ctx.session is not None else {}
     head = table(("solve", ""), [
         ("minimiser", f"{report.get('method', '?')} (robust loss: {report.get('robust', 'none')})"),
+        ("marker model", str(report.get("markers", "rigid"))),
+        ("mirror pairs (asymmetry RMS, mm)",
+         f"{report.get('mirror_pairs', 0)} ({_num(report.get('mirror_asymmetry_mm', 0.0))})"),
         ("residual RMS (mm)", _num(report.get("rms_mm"))),
         ("iterations", report.get("iterations", "-")), ("converged", _num(report.get("converged"))),
         ("seconds", _num(report.get("seconds"), 1)),
@@ -497,6 +500,10 @@ def _solve(ctx: _Context) -> str:
     if per_set:
         parts.append(table(("data set", "residual RMS (mm)"), [(k, _num(v)) for k, v in per_set.items()],
                            "residual per data set"))
+    blend = dict(report.get("blend_by_joint", {}))
+    if blend:
+        parts.append(table(("joint", "median", "largest"), [(j, _num(v[0]), _num(v[1])) for j, v in blend.items()],
+                           "skin blend weights on the parent joint"))
     bones = ctx.metrics.get("solve", {}).get("bones", {})
     if bones:
         parts.append(table(("bone", "solved (mm)", "true (mm)", "error (mm)", "error (%)"),

@@ -141,7 +141,8 @@ def test_the_page_is_static_and_its_links_resolve(report: Path) -> None:
     assert {Path(r).name for r in re.findall(r'<img src="([^"]*)"', page)} >= set(PICTURES)
     for figure in ("Fig. 2c", "Fig. 3", "Fig. 5", "Fig. 6", "Fig. 7", "Fig. 8"):
         assert figure in page
-    for table in ("dots per scan", "marker residual per scan", "coverage per scan", "held-out poses per region"):
+    for table in ("dots per scan", "marker residual per scan", "coverage per scan", "held-out poses per region",
+                  "skin blend weights on the parent joint"):
         assert table in page
     for method in ("template", "static", "nearest", "knn", "rbf"):
         assert f"<td>{method}</td>" in page
