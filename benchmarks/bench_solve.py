@@ -20,13 +20,13 @@ import argparse
 import json
 import os
 import platform
-import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pipeline.core.posesolve import MarkerObservations, SolveResult, solve
+from pipeline.session import load_markerset
 from pipeline.skeleton import load_skeleton
 
 
@@ -36,9 +36,8 @@ def truth_observations(session_dir: str | os.PathLike[str], pairs: bool = False)
     markerset's mirror pairs."""
     root = Path(session_dir)
     truth = json.loads((root / "truth" / "truth.json").read_text())
-    with open(root / "markerset.toml", "rb") as handle:
-        markers = tomllib.load(handle)["markers"]
-    joint_of = {m["label"]: m["joint"] for m in markers}
+    markerset = load_markerset(root / "markerset.toml")
+    joint_of = {m.label: m.joint for m in markerset.markers}
     scans = ["reference", *(s for s in truth["scans"] if s != "reference")]
     positions = []
     for scan in scans:
@@ -48,9 +47,7 @@ def truth_observations(session_dir: str | os.PathLike[str], pairs: bool = False)
     keep = np.isfinite(stacked[..., 0]).any(axis=0)
     labels = tuple(label for label, k in zip(truth["marker_labels"], keep, strict=True) if k)
     index = {label: m for m, label in enumerate(labels)}
-    mirrored = tuple(sorted((index[m["label"]], index[m["mirror"]]) for m in markers
-                            if pairs and m.get("mirror") and m["label"] < m["mirror"]
-                            and m["label"] in index and m["mirror"] in index))
+    mirrored = tuple((index[a], index[b]) for a, b in markerset.mirror_pairs if pairs and a in index and b in index)
     return MarkerObservations(tuple(scans), tuple(truth["scans"][s]["dataset"] for s in scans), labels,
                               tuple(joint_of[label] for label in labels), stacked[:, keep], 0, mirrored)
 

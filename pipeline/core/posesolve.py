@@ -75,8 +75,6 @@ Array = NDArray[np.float64]
 METHODS = ("lm", "lbfgsb", "lbfgsb-fd")
 ROBUST_LOSSES = ("soft_l1", "huber", "cauchy", "arctan")
 UNDERDETERMINED = ("error", "lock", "allow")
-MIRROR = np.diag([-1.0, 1.0, 1.0])
-"""The midline mirror in a midline joint's frame (x is the subject's left, as in the skeleton's mirrored pairs)."""
 NO_PAIRS = np.zeros((0, 2), dtype=np.int64)
 METRE_RANGE = 1.0
 """Metres per unit of a scaled translation DOF: a body fits in [-1, 1] m around its base."""
@@ -137,6 +135,13 @@ def frames_in_order(labels: tuple[str, ...] | list[str], positions: Array, wante
     column = {label: m for m, label in enumerate(labels)}
     padded = np.concatenate([pos, np.full((*pos.shape[:-2], 1, 3), np.nan)], axis=-2)
     return padded[..., [column.get(label, len(column)) for label in wanted], :]
+
+
+def mirror_gaps(local: Array, pairs: Array | tuple[tuple[int, int], ...]) -> Array:
+    """``(Q, 3)`` metres: each mirror pair's ``m_a - diag(-1, 1, 1) m_b`` for local positions ``local (M, 3)`` and
+    marker index pairs ``(Q, 2)``; zero where the pair is exactly symmetric about its joint's midline."""
+    a, b = np.asarray(pairs, dtype=np.int64).reshape(-1, 2).T
+    return local[a] - local[b] @ kin.MIRROR
 
 
 def with_mirrored_twins(local: LocalMarkers, spec: SkeletonSpec) -> LocalMarkers:
@@ -306,8 +311,7 @@ def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
         side_jac = np.vstack([gauge_jac, problem.prior_rows])
     else:
         side, side_jac = np.zeros(0), np.zeros((0, problem.model.global_size))
-    a, b = problem.mirror_pairs.T
-    mirror = np.sqrt(problem.mirror_weight) * (params.local[a] - params.local[b] @ MIRROR)
+    mirror = np.sqrt(problem.mirror_weight) * mirror_gaps(params.local, problem.mirror_pairs)
     cost = 0.5 * f2 * float(np.sum(np.where(problem.active, rho, 0.0))) + 0.5 * float(side @ side) \
         + 0.5 * float(np.sum(mirror * mirror))
     if problem.blend_free is not None and params.blend is not None:
@@ -361,7 +365,7 @@ def _gradient(problem: _Problem, terms: _Terms) -> tuple[Array, Array, Array]:
     a, b = problem.mirror_pairs.T
     root = np.sqrt(problem.mirror_weight)
     np.add.at(g_local, a, root * terms.mirror)
-    np.add.at(g_local, b, -root * terms.mirror @ MIRROR)
+    np.add.at(g_local, b, -root * terms.mirror @ kin.MIRROR)
     if problem.blend_free is not None:
         g_blend = np.einsum("smi,smi->m", jac.d_blend, wr) + problem.blend_prior ** 2 * terms.blend
         g_local = np.hstack([g_local, np.where(problem.blend_free, g_blend, 0.0)[:, None]])
@@ -473,10 +477,10 @@ def _add_mirror_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64
             g_shared[ca:ca + 3] += root * r
         if cb >= 0:
             v[cb:cb + 3, cb:cb + 3] += weight * np.eye(3)
-            g_shared[cb:cb + 3] -= root * (MIRROR @ r)
+            g_shared[cb:cb + 3] -= root * (kin.MIRROR @ r)
         if ca >= 0 and cb >= 0:
-            v[ca:ca + 3, cb:cb + 3] -= weight * MIRROR
-            v[cb:cb + 3, ca:ca + 3] -= weight * MIRROR
+            v[ca:ca + 3, cb:cb + 3] -= weight * kin.MIRROR
+            v[cb:cb + 3, ca:ca + 3] -= weight * kin.MIRROR
 
 
 def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float] | None:

@@ -93,12 +93,11 @@ def _blend_by_joint(local) -> dict[str, list[float]]:
 def _asymmetry_mm(local: np.ndarray, pairs: tuple[tuple[int, int], ...]) -> float:
     """RMS distance (mm) between each paired marker's local position ``(M, 3)`` and its mirror's mirror image: how
     far from symmetric the solve left the pairs (0.0 without pairs)."""
-    from pipeline.core.posesolve import MIRROR
+    from pipeline.core.posesolve import mirror_gaps
 
     if not pairs:
         return 0.0
-    a, b = np.array(pairs).T
-    return float(np.sqrt(np.mean(np.sum((local[a] - local[b] @ MIRROR) ** 2, axis=1))) * 1000)
+    return float(np.sqrt(np.mean(np.sum(mirror_gaps(local, pairs) ** 2, axis=1))) * 1000)
 
 
 def _per_dataset(datasets: tuple[str, ...], residuals: np.ndarray) -> dict[str, float]:
