@@ -194,8 +194,8 @@ def cmd_solve(args: argparse.Namespace) -> int:
                   f"unused markers: {', '.join(rig.get('unused_markers', [])) or 'none'}")
     blend = rig.get("blend_by_joint", {})
     if blend:
-        console.print("skin blend weights on the parent joint, median (largest): "
-                      + ", ".join(f"{j} {v[0]:.2f} ({v[1]:.2f})" for j, v in blend.items()))
+        console.print("skin blend weights on the next joints, median (largest): " + ", ".join(
+            f"{j} -> {k} {v[0]:.2f} ({v[1]:.2f})" for j, shares in blend.items() for k, v in dict(shares).items()))
     if rig.get("mirror_pairs"):
         console.print(f"mirror pairs: {rig['mirror_pairs']}, "
                       f"asymmetry RMS {rig.get('mirror_asymmetry_mm', 0.0):.2f} mm")

@@ -502,8 +502,10 @@ def _solve(ctx: _Context) -> str:
                            "residual per data set"))
     blend = dict(report.get("blend_by_joint", {}))
     if blend:
-        parts.append(table(("joint", "median", "largest"), [(j, _num(v[0]), _num(v[1])) for j, v in blend.items()],
-                           "skin blend weights on the parent joint"))
+        parts.append(table(("joint", "follows", "median", "largest"),
+                           [(j, k, _num(v[0]), _num(v[1])) for j, shares in blend.items()
+                            for k, v in dict(shares).items()], "skin blend weights on the next joints",
+                           numeric=(False, False, True, True)))
     bones = ctx.metrics.get("solve", {}).get("bones", {})
     if bones:
         parts.append(table(("bone", "solved (mm)", "true (mm)", "error (mm)", "error (%)"),

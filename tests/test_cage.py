@@ -24,7 +24,6 @@ from pipeline.core.cage import (
 from pipeline.core.rotations import matrix_to_quat, quat_from_axis_angle, quat_slerp, quat_to_matrix
 from pipeline.core.subdivision import Subdivision
 from pipeline.errors import InputError
-from pipeline.skeleton import load_skeleton
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 # Two bent-elbow arm scans and a twisted one: with arm_11 alone (bent and twisted 130 degrees) the elbow's axis is
@@ -94,32 +93,39 @@ def rig(built):
 
 def test_rig_markers_reproduce_the_solve_residual(built, rig):
     """The rig layer round trip: its per-scan frames, local markers and skin blend weights (the solve stage's
-    default marker model) put the markers where the solve did, to the report's residual."""
+    default marker model) put the markers where the solve did, to the report's residual. The markers are recomputed
+    here with the mesh skinning kernel (:func:`pipeline.core.skinning.dual_quaternion`), not the solve's own."""
+    import scipy.sparse as sp
+
     from pipeline.asset import checked_layout
+    from pipeline.core.rotations import matrix_to_quat
+    from pipeline.core.skinning import dual_quaternion
     from pipeline.session import load_session
     from pipeline.stages.solve import read_observations
 
     session = load_session(built / "session")
     obs, _ = read_observations(session, checked_layout(built / "asset", session.root))
     names = [p.rsplit("/", 1)[-1] for p in rig["joint_paths"]]
-    parents = {j.name: j.parent for j in load_skeleton().joints}
-    blend = rig["marker_blend"]
-    assert rig["report"]["markers"] == "blended" and blend.shape == (len(rig["marker_labels"]),)
-    assert blend.min() >= 0.0 and blend.max() <= 1.0 and blend.max() > 0.05
+    blend, skin_joints = rig["marker_blend"], rig["marker_skin_joints"]
+    assert rig["report"]["markers"] == "blended" and blend.shape == (len(rig["marker_labels"]), 3)
+    assert blend.min() >= 0.0 and blend.sum(axis=1).max() <= 1.0 and blend.max() > 0.05
     index = {label: m for m, label in enumerate(rig["marker_labels"])}
+    rows = [index[label] for label in obs.labels]
+    # Each marker's skin weights over all joints (its own gets the rest), and its point in the reference pose.
+    weights = np.zeros((len(rows), len(names)))
+    for i, r in enumerate(rows):
+        weights[i, names.index(rig["marker_joints"][r])] = 1.0 - blend[r].sum()
+        for name, w in zip(skin_joints[r], blend[r], strict=True):
+            weights[i, names.index(name)] += w
+    bind = rig["bind"]
+    joint = [names.index(rig["marker_joints"][r]) for r in rows]
+    rest = np.einsum("mij,mj->mi", bind[joint, :3, :3], rig["local_markers"][rows]) + bind[joint, :3, 3]
     squares = []
     for s, scan in enumerate(obs.scans):
-        frames = rig["scans"][scan]["frames"]
-        for m, label in enumerate(obs.labels):
-            if not np.isfinite(obs.positions[s, m, 0]):
-                continue
-            r = index[label]
-            joint = names.index(rig["marker_joints"][r])
-            parent = names.index(parents[names[joint]]) if parents[names[joint]] else joint
-            local = rig["local_markers"][r]
-            rigid = frames[joint, :3, :3] @ local + frames[joint, :3, 3]
-            carried = frames[parent, :3, :3] @ local + frames[joint, :3, 3]
-            squares.append(np.sum(((1 - blend[r]) * rigid + blend[r] * carried - obs.positions[s, m]) ** 2))
+        motion = rig["scans"][scan]["frames"] @ np.linalg.inv(bind)  # (J, 4, 4): reference pose -> this scan
+        posed = dual_quaternion(rest, sp.csr_array(weights), matrix_to_quat(motion[:, :3, :3]), motion[:, :3, 3])
+        seen = np.isfinite(obs.positions[s, :, 0])
+        squares += list(np.sum((posed[seen] - obs.positions[s, seen]) ** 2, axis=1))
     assert np.sqrt(np.mean(squares)) * 1000 == pytest.approx(rig["report"]["rms_mm"], rel=1e-6)
 
 

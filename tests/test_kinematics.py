@@ -77,14 +77,18 @@ def test_jacobian_matches_finite_differences_for_every_dof_kind(spec):
 
 
 def test_blended_marker_jacobian_matches_finite_differences(spec):
-    """Skin-blended markers (a weight on the joint's parent): every block, the weights' own derivative too; weight
-    0 is the rigid marker and weight 1 rides rigidly on the parent at ``t_j + m``."""
+    """Skin-blended markers (dual-quaternion weights on the joint's parent and children): every block, the
+    weights' own derivatives too; all weights 0 is the rigid marker, and weight 1 on one influence rides rigidly on
+    that joint at the marker's rest point."""
     model = kin.kinematic_model(spec)
     rng = np.random.default_rng(11)
     scans, markers = 2, 2 * model.joint_count
     marker_joint = np.tile(np.arange(model.joint_count), 2)
+    influence = kin.skin_influences(model, marker_joint)
+    assert influence.shape == (markers, 3)  # the abdomen: the waist and both clavicles
     rigid = _random_params(model, rng, scans, markers)
-    params = replace(rigid, blend=rng.uniform(0.0, 1.0, size=markers))
+    blend = rng.dirichlet(np.ones(influence.shape[1] + 1), size=markers)[:, 1:]
+    params = replace(rigid, blend=blend)
     jac = kin.marker_jacobian(model, params, marker_joint)
     np.testing.assert_allclose(jac.positions, kin.marker_positions(model, params, marker_joint), atol=1e-15)
 
@@ -107,16 +111,21 @@ def test_blended_marker_jacobian_matches_finite_differences(spec):
         step[:, c] = H  # each marker's position depends on its own local position only
         numeric = (positions(local=params.local + step) - positions(local=params.local - step)) / (2 * H)
         worst = max(worst, _relative_error(numeric, jac.d_local[..., c]))
-    numeric = (positions(blend=params.blend + H) - positions(blend=params.blend - H)) / (2 * H)
-    worst = max(worst, _relative_error(numeric, jac.d_blend))
+    for c in range(influence.shape[1]):
+        step = np.zeros_like(blend)
+        step[:, c] = H
+        numeric = (positions(blend=blend + step) - positions(blend=blend - step)) / (2 * H)
+        worst = max(worst, _relative_error(numeric, jac.d_blend[..., c]))
     assert worst < 1e-6, worst
-    np.testing.assert_allclose(positions(blend=np.zeros(markers)), kin.marker_positions(model, rigid, marker_joint),
-                               atol=1e-15)
-    # Weight 1: the marker rides on its parent, at its local position plus its joint's bone translation.
-    parent = np.where(model.parents[marker_joint] >= 0, model.parents[marker_joint], marker_joint)
+    np.testing.assert_allclose(positions(blend=np.zeros_like(blend)), kin.marker_positions(model, rigid, marker_joint),
+                               atol=1e-12)
+    # Weight 1 on the parent: the marker rides on its parent, at its local position plus its joint's bone translation.
+    parent = influence[:, 0]
     on_parent = params.local + np.where(model.parents[marker_joint, None] >= 0,
                                         kin.bone_translations(model, params.glob)[marker_joint], 0.0)
-    np.testing.assert_allclose(positions(blend=np.ones(markers)),
+    first = np.zeros_like(blend)
+    first[:, 0] = 1.0
+    np.testing.assert_allclose(positions(blend=first),
                                kin.marker_positions(model, replace(rigid, local=on_parent), parent), atol=1e-12)
 
 

@@ -142,7 +142,7 @@ def test_the_page_is_static_and_its_links_resolve(report: Path) -> None:
     for figure in ("Fig. 2c", "Fig. 3", "Fig. 5", "Fig. 6", "Fig. 7", "Fig. 8"):
         assert figure in page
     for table in ("dots per scan", "marker residual per scan", "coverage per scan", "held-out poses per region",
-                  "skin blend weights on the parent joint"):
+                  "skin blend weights on the next joints"):
         assert table in page
     for method in ("template", "static", "nearest", "knn", "rbf"):
         assert f"<td>{method}</td>" in page

@@ -23,11 +23,15 @@ Frames: joint ``j``'s world frame is ``W_j = W_parent(j) Trans(t_j) Rot(L_j)`` w
 translation and ``L_j`` its local rotation; the base is ``Trans(base translation) Rot(base
 rotation)``. A marker on joint ``j`` with local position ``m`` is at ``c(m; q, k) = p_j + R_j m``.
 
-**Skin-blended markers** (an extension of the paper's model, docs/design.md): a marker may also carry a weight
-``w`` in [0, 1] on its joint's parent ``p``, as linear blend skinning between the two: ``c = (1 - w) (p_j + R_j
-m) + w (p_j + R_p m) = p_j + R_p ((1 - w) L_j + w I) m``, so skin that lags its joint's rotation by a share ``w``
-(the shoulder cap, a forearm's half-twisting skin) is modelled, not averaged into the joint centre. ``w = 0`` is the
-paper's rigid marker; :attr:`Params.blend` None means every marker is rigid.
+**Skin-blended markers** (an extension of the paper's model, docs/design.md): a marker may also follow the joints
+next to its own, as a point of skin would: its *influences* (:func:`skin_influences`) are its joint ``j``, ``j``'s
+parent and ``j``'s children (not ``end`` joints, which add no rotation), and it carries a weight ``w_k`` in [0, 1] on
+each of them but its own (which gets ``1 - sum w_k``). Influence ``k`` moves the marker's rest point ``p = r_j + m``
+(``r`` the joints' origins with every rotation zero, the reference scan's layout) rigidly, ``A_k(p) = p_k + R_k (p -
+r_k)``, and the marker is the dual-quaternion blend of those motions (:mod:`pipeline.core.dualquat`): so skin that
+lags its joint's rotation (the shoulder cap), turns with a share of a limb's twist (the forearm near the elbow) or
+bends with the spine on both sides of a joint (the waist) is modelled, not averaged into the joint centre. All
+weights zero is the paper's rigid marker; :attr:`Params.blend` None means every marker is rigid.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.core.dualquat import blend_points
 from pipeline.core.rotations import matrix_to_quat, quat_to_matrix
 
 if TYPE_CHECKING:
@@ -235,8 +240,9 @@ class Params:
 
     ``pose (S, P)``: per-scan entries (metres, radians); ``glob (K,)``: global kinematics;
     ``local (M, 3)``: marker positions in their joints' frames, metres; ``chart (S, J, 3, 3)``: the
-    rotation each base/quaternion rotation vector is measured from (identity for other joints); ``blend (M,)``:
-    each marker's skin weight on its joint's parent (the module docstring; None: all rigid, 0 for the root's).
+    rotation each base/quaternion rotation vector is measured from (identity for other joints); ``blend (M, B)``:
+    each marker's skin weights on its influences after its own joint, in :func:`skin_influences` order (the module
+    docstring; None: all rigid; 0 in the padding columns).
     """
 
     pose: Array
@@ -302,18 +308,48 @@ def marker_positions(model: KinematicModel, params: Params, marker_joint: NDArra
     """Eq. 3's ``c(m_j; q_i, k)``: world positions ``(S, M, 3)`` of markers on joints ``marker_joint (M,)``
     (skin-blended where ``params.blend`` says so)."""
     rot, origin = joint_frames(model, params)
-    rigid = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot[:, marker_joint], params.local)
     if params.blend is None:
-        return rigid
-    carried = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot[:, _blend_parent(model, marker_joint)],
-                                                  params.local)
-    return rigid + params.blend[:, None] * (carried - rigid)
+        return origin[:, marker_joint] + np.einsum("smij,mj->smi", rot[:, marker_joint], params.local)
+    return _skin_blend(model, params, marker_joint, rot, origin)[0].position
 
 
-def _blend_parent(model: KinematicModel, marker_joint: NDArray[np.int64]) -> NDArray[np.int64]:
-    """The joint whose rotation a blended marker's ``w`` share follows: its joint's parent (itself at the root)."""
-    parent = model.parents[marker_joint]
-    return np.where(parent >= 0, parent, marker_joint)
+def skin_influences(model: KinematicModel, marker_joint: NDArray[np.int64]) -> NDArray[np.int64]:
+    """``(M, B)`` the joints a skin-blended marker follows besides its own (:attr:`Params.blend`'s columns): its
+    joint's parent, then its joint's children that are not ``end`` joints, in joint order; padded with the marker's
+    own joint (a column that changes nothing). ``B`` is the most any joint of the skeleton has, so the columns of a
+    marker set and of its mirror twins (:func:`pipeline.core.posesolve.with_mirrored_twins`) line up."""
+    kinds = np.array(model.kinds)
+    rows = [([int(model.parents[j])] if model.parents[j] >= 0 else [])
+            + [int(c) for c in np.flatnonzero((model.parents == j) & (kinds != "end"))]
+            for j in range(model.joint_count)]
+    width = max(max(len(r) for r in rows), 1)
+    table = np.array([r + [j] * (width - len(r)) for j, r in enumerate(rows)], dtype=np.int64)
+    return table[np.asarray(marker_joint, dtype=np.int64)]
+
+
+def rest_origins(model: KinematicModel, glob: Array) -> Array:
+    """Every joint's origin ``(J, 3)`` metres with all rotations zero and the base at the world origin: the
+    layout skin-blended markers' rest points live in."""
+    t = bone_translations(model, glob)
+    out = np.zeros((model.joint_count, 3))
+    for j in range(1, model.joint_count):
+        out[j] = out[model.parents[j]] + t[j]
+    return out
+
+
+def _skin_blend(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64], rot: Array, origin: Array
+                ) -> tuple[object, NDArray[np.int64], Array]:
+    """The dual-quaternion blend of skin-blended markers (the module docstring): the
+    :class:`~pipeline.core.dualquat.PointBlend` over influences ``(M, 1 + B)`` (own joint first), those influences,
+    and the rest origins ``(J, 3)``."""
+    rest = rest_origins(model, params.glob)
+    influence = np.concatenate([marker_joint[:, None], skin_influences(model, marker_joint)], axis=1)
+    quats = matrix_to_quat(rot)  # (S, J, 4)
+    moved = origin - np.einsum("sjik,jk->sji", rot, rest)  # (S, J, 3): A_k(p) = R_k p + moved_k
+    blend = np.asarray(params.blend, dtype=np.float64)
+    weights = np.concatenate([1.0 - blend.sum(axis=1, keepdims=True), blend], axis=1)
+    points = rest[marker_joint] + params.local
+    return blend_points(quats[:, influence], moved[:, influence], weights, points), influence, rest
 
 
 @dataclass(frozen=True)
@@ -323,7 +359,7 @@ class MarkerJacobian:
     ``positions (S, M, 3)`` metres. ``d_pose (S, M, 3, P)``: with respect to scan ``s``'s own pose
     entries (a scan's markers depend on no other scan's pose). ``d_global (S, M, 3, K)``: with
     respect to the global kinematics. ``d_local (S, M, 3, 3)``: with respect to the marker's own
-    local position (no other marker's). ``d_blend (S, M, 3)``: with respect to the marker's own blend weight
+    local position (no other marker's). ``d_blend (S, M, 3, B)``: with respect to the marker's own blend weights
     (None when the markers are rigid, ``Params.blend`` None).
     """
 
@@ -341,29 +377,22 @@ def marker_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray
     the ``k``-th column of ``R_j J_r(w)``. Angles: ``d c / d theta = (R_parent a) x (c - p_j)``.
     Translations: ``d c / d t_j = R_parent trans_map[j]`` for markers under ``j``. Axes, from
     Rodrigues' formula: ``d (R(a, theta) v) / d a = -sin(theta) [v]x + (1 - cos(theta)) (a v^T + (a.v) I)``.
-    A blended marker is ``(1 - w) c_rigid + w c_carried`` (:func:`marker_positions`); ``c_carried`` is moved by
-    everything that moves ``c_rigid`` except its own joint's rotation and axis, and ``d c / d w = c_carried -
-    c_rigid``.
+    A skin-blended marker is the chain rule through its blend (:func:`_skin_jacobian`).
     """
     axes, d_axes = joint_axes(model, params.glob)
     rot, origin = joint_frames(model, params)
+    if params.blend is not None:
+        return _skin_jacobian(model, params, marker_joint, rot, origin, axes, d_axes)
     rot_m = rot[:, marker_joint]
     rigid = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot_m, params.local)
-    d_pose, d_global = _chain_derivatives(model, params, rot, origin, axes, d_axes, marker_joint, rigid, True)
-    if params.blend is None:
-        return MarkerJacobian(rigid, d_pose, d_global, rot_m)
-    rot_p = rot[:, _blend_parent(model, marker_joint)]
-    carried = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot_p, params.local)
-    d_pose2, d_global2 = _chain_derivatives(model, params, rot, origin, axes, d_axes, marker_joint, carried, False)
-    w = params.blend[:, None, None]
-    return MarkerJacobian(rigid + params.blend[:, None] * (carried - rigid), d_pose + w * (d_pose2 - d_pose),
-                          d_global + w * (d_global2 - d_global), rot_m + w * (rot_p - rot_m), carried - rigid)
+    d_pose, d_global = _chain_derivatives(model, params, rot, origin, axes, d_axes, marker_joint, rigid)
+    return MarkerJacobian(rigid, d_pose, d_global, rot_m)
 
 
 def _chain_derivatives(model: KinematicModel, params: Params, rot: Array, origin: Array, axes: Array, d_axes: Array,
-                       marker_joint: NDArray[np.int64], positions: Array, own_rotation: bool) -> tuple[Array, Array]:
-    """``d_pose (S, M, 3, P)`` and ``d_global (S, M, 3, K)`` of points ``positions (S, M, 3)`` carried by the
-    chain above each marker's joint: by the joint's own rotation (and axis) too where ``own_rotation``."""
+                       marker_joint: NDArray[np.int64], positions: Array) -> tuple[Array, Array]:
+    """``d_pose (S, M, 3, P)`` and ``d_global (S, M, 3, K)`` of points ``positions (S, M, 3)`` rigidly carried by
+    each marker's joint."""
     s_count, m_count = params.pose.shape[0], len(marker_joint)
     d_pose = np.zeros((s_count, m_count, 3, model.pose_size))
     d_pose[:, :, :, BASE_TRANSLATION] = np.eye(3)
@@ -373,18 +402,15 @@ def _chain_derivatives(model: KinematicModel, params: Params, rot: Array, origin
         if hit.size == 0:
             continue
         parent = model.parents[j]
-        # The markers joint j's rotation moves (a blended marker's carried point follows its parent, not j; the
-        # root's markers have no parent, and their carried point is the rigid one).
-        turned = hit if own_rotation or parent < 0 else hit[marker_joint[hit] != j]
-        rel = positions[:, turned] - origin[:, j, None]  # (S, H, 3) marker relative to the joint, world axes
+        rel = positions[:, hit] - origin[:, j, None]  # (S, H, 3) marker relative to the joint, world axes
         o = model.rot_offset[j]
         if model.rot_size[j] == 3:
             u = rot[:, j] @ so3_right_jacobian(params.pose[:, o:o + 3])  # (S, 3, 3) columns: world axes
             cols = np.cross(np.swapaxes(u, 1, 2)[:, None, :, :], rel[:, :, None, :])  # (S, H, 3 dofs, 3)
-            d_pose[:, turned, :, o:o + 3] = np.swapaxes(cols, 2, 3)
+            d_pose[:, hit, :, o:o + 3] = np.swapaxes(cols, 2, 3)
         elif model.rot_size[j] == 1:
             u = rot[:, parent] @ axes[j]  # (S, 3)
-            d_pose[:, turned, :, o:o + 1] = np.cross(u[:, None, :], rel)[..., None]
+            d_pose[:, hit, :, o:o + 1] = np.cross(u[:, None, :], rel)[..., None]
         if model.trans_offset[j] >= 0:
             o = model.trans_offset[j]
             d_global[:, hit, :, o:o + 3] += (rot[:, parent] @ model.trans_map[j])[:, None]
@@ -395,8 +421,84 @@ def _chain_derivatives(model: KinematicModel, params: Params, rot: Array, origin
             a = axes[j]
             d_rot_v = (-np.sin(theta) * skew(v)
                        + (1.0 - np.cos(theta)) * (a[:, None] * v[:, :, None, :] + (v @ a)[..., None, None] * np.eye(3)))
-            d_global[:, turned, :, o:o + 2] += rot[:, parent][:, None] @ (d_rot_v @ d_axes[j])
+            d_global[:, hit, :, o:o + 2] += rot[:, parent][:, None] @ (d_rot_v @ d_axes[j])
     return d_pose, d_global
+
+
+def _frame_rates(model: KinematicModel, params: Params, rot: Array, origin: Array, axes: Array, d_axes: Array
+                 ) -> tuple[Array, Array, Array, Array]:
+    """How every joint's frame moves with every parameter: world rotation rates ``(S, J, 3, N)`` (radians per unit)
+    and origin rates ``(S, J, 3, N)`` (metres per unit), first for the ``P`` pose entries, then for the ``K``
+    global ones (``N`` each)."""
+    s_count, j_count = rot.shape[:2]
+    turn_p = np.zeros((s_count, j_count, 3, model.pose_size))
+    move_p = np.zeros_like(turn_p)
+    move_p[..., BASE_TRANSLATION] = np.eye(3)
+    turn_g = np.zeros((s_count, j_count, 3, model.global_size))
+    move_g = np.zeros_like(turn_g)
+
+    def turning(under: NDArray[np.int64], j: int, rates: Array, turn: Array, move: Array, cols: slice) -> None:
+        # rates (S, 3, n): world rotation rates of joint j's frame, which turn everything under j about j's origin.
+        turn[:, under, :, cols] += rates[:, None]
+        rel = origin[:, under] - origin[:, j, None]  # (S, H, 3)
+        move[:, under, :, cols] += np.swapaxes(np.cross(np.swapaxes(rates, 1, 2)[:, None], rel[:, :, None]), 2, 3)
+
+    for j in range(j_count):
+        under = np.flatnonzero(model.below[j])
+        parent = model.parents[j]
+        o = model.rot_offset[j]
+        if model.rot_size[j] == 3:
+            turning(under, j, rot[:, j] @ so3_right_jacobian(params.pose[:, o:o + 3]), turn_p, move_p,
+                    slice(o, o + 3))
+        elif model.rot_size[j] == 1:
+            turning(under, j, (rot[:, parent] @ axes[j])[..., None], turn_p, move_p, slice(o, o + 1))
+        if model.trans_offset[j] >= 0:
+            o = model.trans_offset[j]
+            move_g[:, under, :, o:o + 3] += (rot[:, parent] @ model.trans_map[j])[:, None]
+        if model.axis_offset[j] >= 0 and model.rot_size[j] == 1:
+            # d/da of R(a, theta) for a tangent d_a: the left rotation rate sin(theta) d_a + (1 - cos(theta)) a x d_a.
+            o = model.axis_offset[j]
+            theta = params.pose[:, model.rot_offset[j]][:, None, None]
+            d_a = d_axes[j]  # (3, 2)
+            local = np.sin(theta) * d_a + (1.0 - np.cos(theta)) * np.cross(axes[j], d_a.T).T
+            turning(under, j, rot[:, parent] @ local, turn_g, move_g, slice(o, o + 2))
+    return turn_p, move_p, turn_g, move_g
+
+
+def _skin_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64], rot: Array,
+                   origin: Array, axes: Array, d_axes: Array) -> MarkerJacobian:
+    """:func:`marker_jacobian` for skin-blended markers: the chain rule through the blend's derivatives.
+
+    Influence ``k``'s motion ``A_k(p) = R_k p + (p_k - R_k r_k)`` turns at the rate ``phi`` of its frame and
+    translates at ``dp_k - phi x (R_k r_k) - R_k dr_k`` (``r_k`` the rest origin, which the bone translations
+    move); the rest point ``r_j + m`` moves with ``dr_j`` and ``dm``.
+    """
+    skin, influence, rest = _skin_blend(model, params, marker_joint, rot, origin)
+    turn_p, move_p, turn_g, move_g = _frame_rates(model, params, rot, origin, axes, d_axes)
+    rest_world = np.einsum("sjik,jk->sji", rot, rest)  # R_k r_k, (S, J, 3)
+    # Rest-origin rates (J, 3, K): a bone translation moves the rest origins of every joint under it.
+    d_rest = np.zeros((model.joint_count, 3, model.global_size))
+    for j in np.flatnonzero(model.trans_offset >= 0):
+        o = model.trans_offset[j]
+        d_rest[model.below[j], :, o:o + 3] += model.trans_map[j]
+
+    def chained(turn: Array, move: Array, d_r: Array | None) -> Array:
+        shift = move + np.cross(rest_world[..., None, :], np.swapaxes(turn, 2, 3)).swapaxes(2, 3)  # - phi x R_k r_k
+        if d_r is not None:
+            shift = shift - rot @ d_r[None]
+        out = np.zeros((*skin.position.shape, turn.shape[-1]))
+        for k in range(influence.shape[1]):
+            joints = influence[:, k]
+            out += skin.d_rotation[:, :, k] @ turn[:, joints] + skin.d_translation[:, :, k] @ shift[:, joints]
+        if d_r is not None:
+            out += skin.d_point @ d_r[marker_joint][None]
+        return out
+
+    d_pose = chained(turn_p, move_p, None)
+    d_global = chained(turn_g, move_g, d_rest)
+    d_blend = skin.d_weight[..., 1:] - skin.d_weight[..., :1]
+    return MarkerJacobian(skin.position, d_pose, d_global, np.broadcast_to(skin.d_point, (*d_pose.shape[:2], 3, 3)),
+                          d_blend)
 
 
 def gauge_residuals(model: KinematicModel, glob: Array) -> tuple[Array, Array]:

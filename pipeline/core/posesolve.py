@@ -37,9 +37,9 @@ Markers painted in mirror pairs on the midline joints (``MarkerObservations.mirr
 that holds each pair's local positions near mirror images (``solve(mirror_weight=)``).
 
 Skin-blended markers (``solve(blended=True)``, beyond the paper): once the skeleton is solved with rigid markers,
-each marker's weight on its joint's parent (linear blend skinning between the two, :mod:`pipeline.core.kinematics`)
-is solved with the skeleton held, so IK follows skin that lags its bone; :func:`solve_pose` uses the weights of
-the ``LocalMarkers`` it is given.
+each marker's skin weights on its joint's parent and children (dual-quaternion blending,
+:mod:`pipeline.core.kinematics`) are solved with the skeleton held, so IK follows skin that lags its bone;
+:func:`solve_pose` uses the weights of the ``LocalMarkers`` it is given.
 
 Two minimisers of the same objective: ``"lm"`` (default), Levenberg-Marquardt whose normal
 equations exploit the block structure (each scan's rows touch only its own pose: the per-scan
@@ -83,6 +83,13 @@ RADIAN_RANGE = np.pi
 BLEND_PRIOR = 0.01
 """Metres of residual per unit of a marker's blend weight (:func:`solve` with ``blended``): a weak pull toward the
 rigid marker, so a weight the scans do not decide (a joint that never turns) stays at zero."""
+BLEND_SMOOTHING = 0.1
+"""Metres of residual per unit difference between the blend weights of two markers of one joint at the same place
+(:func:`solve` with ``blended``; it fades with their distance over :data:`BLEND_RADIUS`): skin weights vary
+smoothly over the skin, so a marker the scans never saw turn (a forearm marker hidden in every twisted scan) takes
+its neighbours' weights instead of the pull toward rigid."""
+BLEND_RADIUS = 0.05
+"""Metres: the distance over which neighbouring markers' blend weights are held alike (:data:`BLEND_SMOOTHING`)."""
 MIRROR_WEIGHT = 10.0
 """The weight of each mirror pair's residual (:func:`solve`), as many marker observations' worth."""
 PRIOR_FLOOR = 0.01
@@ -118,7 +125,8 @@ class MarkerObservations:
 @dataclass(frozen=True)
 class LocalMarkers:
     """Each marker's position in its joint's frame: ``labels (M)``, ``joints (M)``, ``positions (M, 3)`` metres;
-    ``blend (M,)``: each marker's skin weight on its joint's parent (:mod:`pipeline.core.kinematics`; None: rigid
+    ``blend (M, B)``: each marker's skin weights on its joint's parent and children
+    (:func:`pipeline.core.kinematics.skin_influences` order, :mod:`pipeline.core.kinematics`; None: rigid
     markers, the paper's)."""
 
     labels: tuple[str, ...]
@@ -142,6 +150,15 @@ def mirror_gaps(local: Array, pairs: Array | tuple[tuple[int, int], ...]) -> Arr
     marker index pairs ``(Q, 2)``; zero where the pair is exactly symmetric about its joint's midline."""
     a, b = np.asarray(pairs, dtype=np.int64).reshape(-1, 2).T
     return local[a] - local[b] @ kin.MIRROR
+
+
+def skin_joints(spec: SkeletonSpec, joints: tuple[str, ...] | list[str]) -> list[list[str]]:
+    """For markers on ``joints (M)``, the names ``(M, B)`` of the joints their skin blend weights are on
+    (:func:`pipeline.core.kinematics.skin_influences`: the joint's parent, its children, then padding with the
+    marker's own joint)."""
+    model = kin.kinematic_model(spec)
+    table = kin.skin_influences(model, np.array([spec.names.index(j) for j in joints], dtype=np.int64))
+    return [[spec.names[j] for j in row] for row in table]
 
 
 def with_mirrored_twins(local: LocalMarkers, spec: SkeletonSpec) -> LocalMarkers:
@@ -258,10 +275,14 @@ class _Problem:
     # (Q, 2) markers whose local positions mirror each other: residual sqrt(mirror_weight) (m_a - X m_b)
     mirror_pairs: NDArray[np.int64] = field(default_factory=NO_PAIRS.copy)
     mirror_weight: float = 0.0
-    # (M,) markers whose skin blend weight is solved (None: params.blend is held, and no blend columns);
+    # (M, B) the skin blend weights that are solved (None: params.blend is held, and no blend columns);
     # each weight w adds the residual blend_prior * w (metres), a weak pull toward the rigid marker.
     blend_free: NDArray[np.bool_] | None = None
     blend_prior: float = 0.0
+    # (R, 2) markers of one joint near each other on the skin, and (R,) metres per unit weight: each pair adds the
+    # residual smooth * (w_a - w_b) per shared weight, so a weight the scans leave open follows its neighbours'.
+    blend_pairs: NDArray[np.int64] = field(default_factory=NO_PAIRS.copy)
+    blend_smooth: Array = field(default_factory=lambda: np.zeros(0))
 
 
 def _loss(name: str | None, z: Array) -> tuple[Array, Array]:
@@ -291,7 +312,8 @@ class _Terms:
     side: Array  # (G,) residuals besides the markers: the gauge, then the bone prior
     side_jacobian: Array  # (G, K)
     mirror: Array  # (Q, 3) the mirror pairs' residuals, sqrt(weight) (m_a - X m_b), metres
-    blend: Array | None  # (M,) the blend weights the terms were evaluated at
+    blend: Array | None  # (M, B) the blend weights the terms were evaluated at
+    smooth: Array  # (R, B) the blend pairs' residuals, smooth (w_a - w_b), metres (0 where a weight is held)
 
 
 def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
@@ -314,26 +336,32 @@ def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
     mirror = np.sqrt(problem.mirror_weight) * mirror_gaps(params.local, problem.mirror_pairs)
     cost = 0.5 * f2 * float(np.sum(np.where(problem.active, rho, 0.0))) + 0.5 * float(side @ side) \
         + 0.5 * float(np.sum(mirror * mirror))
+    smooth = np.zeros((0, 0))
     if problem.blend_free is not None and params.blend is not None:
-        cost += 0.5 * problem.blend_prior ** 2 * float(params.blend @ params.blend)
-    return _Terms(cost, residual, weight, jac, side, side_jac, mirror, params.blend)
+        cost += 0.5 * problem.blend_prior ** 2 * float(np.sum(params.blend * params.blend))
+        a, b = problem.blend_pairs.T
+        smooth = np.where(problem.blend_free[a] & problem.blend_free[b],
+                          problem.blend_smooth[:, None] * (params.blend[a] - params.blend[b]), 0.0)
+        cost += 0.5 * float(np.sum(smooth * smooth))
+    return _Terms(cost, residual, weight, jac, side, side_jac, mirror, params.blend, smooth)
 
 
 def _marker_width(problem: _Problem) -> int:
-    """Unknowns per free marker: its local position, and its blend weight where the weights are solved."""
-    return 3 if problem.blend_free is None else 4
+    """Unknowns per free marker: its local position, and its blend weights where the weights are solved."""
+    return 3 if problem.blend_free is None else 3 + problem.blend_free.shape[1]
 
 
 def _moved(problem: _Problem, params: Params, d_pose: Array, d_glob: Array, d_local: Array) -> Params:
     """``params`` plus a step given in scaled units (locked DOFs do not move); ``d_local (M, L)``: local positions,
-    then blend weights (:func:`_marker_width`), which stay in [0, 1]."""
+    then blend weights (:func:`_marker_width`), which stay in [0, 1] and sum to at most 1 (the own joint's share)."""
     pose = params.pose + np.where(problem.pose_free, d_pose * problem.pose_scale, 0.0)
     glob = params.glob + (d_glob * problem.global_scale if problem.solve_globals else 0.0)
     local = params.local + np.where(problem.marker_free[:, None], d_local[:, :3] * problem.local_scale, 0.0)
     blend = params.blend
     if problem.blend_free is not None and blend is not None:
-        free = problem.marker_free & problem.blend_free
-        blend = np.clip(blend + np.where(free, d_local[:, 3] * problem.local_scale, 0.0), 0.0, 1.0)
+        free = problem.marker_free[:, None] & problem.blend_free
+        blend = np.clip(blend + np.where(free, d_local[:, 3:] * problem.local_scale, 0.0), 0.0, 1.0)
+        blend = blend / np.maximum(blend.sum(axis=1, keepdims=True), 1.0)
     return Params(pose, glob, local, params.chart, blend)
 
 
@@ -367,8 +395,11 @@ def _gradient(problem: _Problem, terms: _Terms) -> tuple[Array, Array, Array]:
     np.add.at(g_local, a, root * terms.mirror)
     np.add.at(g_local, b, -root * terms.mirror @ kin.MIRROR)
     if problem.blend_free is not None:
-        g_blend = np.einsum("smi,smi->m", jac.d_blend, wr) + problem.blend_prior ** 2 * terms.blend
-        g_local = np.hstack([g_local, np.where(problem.blend_free, g_blend, 0.0)[:, None]])
+        g_blend = np.einsum("smib,smi->mb", jac.d_blend, wr) + problem.blend_prior ** 2 * terms.blend
+        a, b = problem.blend_pairs.T
+        np.add.at(g_blend, a, problem.blend_smooth[:, None] * terms.smooth)
+        np.add.at(g_blend, b, -problem.blend_smooth[:, None] * terms.smooth)
+        g_local = np.hstack([g_local, np.where(problem.blend_free, g_blend, 0.0)])
     g_local = np.where(problem.marker_free[:, None], g_local * problem.local_scale, 0.0)
     return g_pose, g_glob, g_local
 
@@ -424,14 +455,14 @@ def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
     width = _marker_width(problem)
     if free_m.size:
         jm = (jac.d_local * problem.local_scale * root)[:, free_m]  # (S, F, 3, 3)
-        if width == 4:  # the blend weights' column (zero where a weight is held)
+        if width > 3:  # the blend weights' columns (zero where a weight is held)
             jb = jac.d_blend[:, free_m] * np.where(problem.blend_free[free_m], problem.local_scale, 0.0)[:, None]
-            jm = np.concatenate([jm, (jb * root[:, free_m][..., 0])[..., None]], axis=3)  # (S, F, 3, 4)
+            jm = np.concatenate([jm, jb * root[:, free_m]], axis=3)  # (S, F, 3, 3 + B)
         blocks_w.append(np.einsum("smip,smij->spmj", jq[:, free_m], jm, optimize=True)
                         .reshape(s_count, p, width * free_m.size))
         g_m = np.einsum("smij,smi->mj", jm, rw[:, free_m])
-        if width == 4:
-            g_m[:, 3] += problem.blend_prior ** 2 * problem.local_scale * terms.blend[free_m]
+        if width > 3:
+            g_m[:, 3:] += problem.blend_prior ** 2 * problem.local_scale * terms.blend[free_m]
         grads.append(g_m.ravel())
     g_count = k_count + width * free_m.size
     v = np.zeros((g_count, g_count))
@@ -441,10 +472,11 @@ def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
         v[np.arange(k_count), np.arange(k_count)] += problem.global_scale == 0.0
     if free_m.size:
         mm = np.einsum("smij,smil->mjl", jm, jm)
-        if width == 4:
+        if width > 3:
             # The prior on each weight; a held weight's zero column gets an identity row (its step stays zero).
             held = ~problem.blend_free[free_m]
-            mm[:, 3, 3] += np.where(held, 1.0, problem.blend_prior ** 2 * problem.local_scale ** 2)
+            diagonal = np.arange(3, width)
+            mm[:, diagonal, diagonal] += np.where(held, 1.0, problem.blend_prior ** 2 * problem.local_scale ** 2)
         for i in range(free_m.size):
             a = k_count + width * i
             v[a:a + width, a:a + width] = mm[i]
@@ -455,6 +487,7 @@ def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
     w = np.concatenate(blocks_w, axis=2) if blocks_w else np.zeros((s_count, p, 0))
     g_shared = np.concatenate(grads) if grads else np.zeros(0)
     _add_mirror_terms(problem, terms, free_m, k_count, v, g_shared)
+    _add_smooth_terms(problem, terms, free_m, k_count, v, g_shared)
     groups = tuple((scans, np.flatnonzero(np.any(w[scans] != 0.0, axis=(0, 1)))) for scans in problem.scan_groups)
     return _Normal(u, g_pose, w, v, g_shared, groups)
 
@@ -481,6 +514,30 @@ def _add_mirror_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64
         if ca >= 0 and cb >= 0:
             v[ca:ca + 3, cb:cb + 3] -= weight * kin.MIRROR
             v[cb:cb + 3, ca:ca + 3] -= weight * kin.MIRROR
+
+
+def _add_smooth_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64], k_count: int, v: Array,
+                      g_shared: Array) -> None:
+    """Add the blend pairs' rows (``_Problem.blend_pairs``) to the shared normal equations (in place): each couples
+    the same weight column of two markers' local blocks."""
+    if problem.blend_free is None or not len(problem.blend_pairs):
+        return
+    width = _marker_width(problem)
+    column = np.full(len(problem.marker_joint), -1)
+    column[free_m] = k_count + width * np.arange(free_m.size)
+    for (a, b), smooth, r in zip(problem.blend_pairs, problem.blend_smooth, terms.smooth, strict=True):
+        ca, cb = column[a], column[b]
+        if ca < 0 or cb < 0:
+            continue
+        shared = np.flatnonzero(problem.blend_free[a] & problem.blend_free[b])
+        ia, ib = ca + 3 + shared, cb + 3 + shared
+        weight = (smooth * problem.local_scale) ** 2
+        v[ia, ia] += weight
+        v[ib, ib] += weight
+        v[ia, ib] -= weight
+        v[ib, ia] -= weight
+        g_shared[ia] += smooth * problem.local_scale * r[shared]
+        g_shared[ib] -= smooth * problem.local_scale * r[shared]
 
 
 def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float] | None:
@@ -636,7 +693,7 @@ def _lbfgsb(problem: _Problem, params: Params, max_iterations: int, deadline: fl
     free_local = np.broadcast_to(problem.marker_free[:, None], (len(problem.marker_joint), _marker_width(problem)))
     if problem.blend_free is not None:
         free_local = free_local.copy()
-        free_local[:, 3] &= problem.blend_free
+        free_local[:, 3:] &= problem.blend_free
     k_count = problem.model.global_size if problem.solve_globals else 0
     sizes = (int(free_pose.sum()), k_count, int(free_local.sum()))
 
@@ -864,11 +921,34 @@ def _underdetermined(model: KinematicModel, obs: MarkerObservations, seen: NDArr
     return out
 
 
+def _skin_neighbours(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64], smoothing: float
+                     ) -> tuple[NDArray[np.int64], Array]:
+    """Pairs ``(R, 2)`` of markers on one joint within ``2 BLEND_RADIUS`` of each other at rest, and each pair's
+    residual weight ``(R,)``, metres per unit weight: ``smoothing exp(-(d / BLEND_RADIUS)^2)``."""
+    rest = kin.rest_origins(model, params.glob)[marker_joint] + params.local
+    a, b = np.triu_indices(len(marker_joint), k=1)
+    d = np.linalg.norm(rest[a] - rest[b], axis=1)
+    near = (marker_joint[a] == marker_joint[b]) & (d < 2.0 * BLEND_RADIUS)
+    pairs = np.stack([a[near], b[near]], axis=1).astype(np.int64)
+    return pairs, smoothing * np.exp(-(d[near] / BLEND_RADIUS) ** 2)
+
+
+def _skin_free(model: KinematicModel, marker_joint: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """``(M, B)``: the skin blend weights a solve can decide (:func:`pipeline.core.kinematics.skin_influences`):
+    not a padding column, and not between two joints that turn together in every scan (a parent whose child
+    never rotates, or a child that never rotates), where a weight would change nothing."""
+    influence = kin.skin_influences(model, marker_joint)
+    own = marker_joint[:, None]
+    child = np.where(model.parents[influence] == own, influence, own)  # the lower joint of each pair
+    return (influence != own) & (model.rot_size[child] > 0)
+
+
 def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "lm", robust: str | None = None,
           *, robust_scale: float | None = None, outlier_threshold: float = 0.02, min_markers: int = 3,
           underdetermined: str = "error", bone_prior: float = 1.0, prior_rounds: int = 8,
           prior_decay: float = 0.25, prior_tolerance: float = 1e-4, mirror_weight: float = MIRROR_WEIGHT,
-          blended: bool = False, max_iterations: int | None = None, max_seconds: float | None = None
+          blended: bool = False, blend_smoothing: float = BLEND_SMOOTHING, max_iterations: int | None = None,
+          max_seconds: float | None = None
           ) -> SolveResult:
     """Solve eq. 3 for kinematics, poses and local marker positions over all scans (§3.3).
 
@@ -899,10 +979,12 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     template's pull stays, 8 to 17 mm on the upper arm of the virtual subject). ``mirror_weight``: each of
     ``observations.mirror_pairs`` adds ``sqrt(mirror_weight) (m_a - diag(-1, 1, 1) m_b)`` to the objective (as
     many observations' worth), which puts the midline where the paint is symmetric (0: the pairs are ignored;
-    docs/design.md). ``blended``: after all that, with the kinematics held, solve each marker's skin weight on its
-    joint's parent (:mod:`pipeline.core.kinematics`; ``LocalMarkers.blend``) with the poses and local positions,
-    under the weak pull :data:`BLEND_PRIOR` toward rigid: the skeleton is the rigid model's, the markers follow
-    the skin better for IK (False: eq. 3's rigid markers throughout). ``max_iterations`` per
+    docs/design.md). ``blended``: after all that, with the kinematics held, solve each marker's skin weights on its
+    joint's parent and children (:mod:`pipeline.core.kinematics`; ``LocalMarkers.blend``) with the poses and local
+    positions,
+    under the weak pull :data:`BLEND_PRIOR` toward rigid and ``blend_smoothing`` (metres per unit weight, fading over
+    :data:`BLEND_RADIUS`) toward the weights of the same joint's markers nearby: the skeleton is the rigid model's,
+    the markers follow the skin better for IK (False: eq. 3's rigid markers throughout). ``max_iterations`` per
     solve (default 200 for LM, 20000 for L-BFGS-B) and ``max_seconds`` (both solves together)
     bound the work; hitting either leaves ``converged`` false.
 
@@ -1028,13 +1110,16 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
             break
         decided_before = int(decided.sum())
 
-    # Step 5 (an extension, ``blended``): with the skeleton held, each marker's share of its joint's parent, with the
-    # poses and local positions. Solved with the bone translations free, the weights trade against the joint
-    # centres (measured: the shoulder centre 10-13 mm medial, the bones' spread past the prior's gate).
+    # Step 5 (an extension, ``blended``): with the skeleton held, each marker's shares of its joint's parent and
+    # children, with the poses and local positions. Solved with the bone translations free, the weights trade against
+    # the joint centres (measured with a parent weight alone: the shoulder centre 10-13 mm medial, the bones' spread
+    # past the prior's gate).
     if blended:
-        params = replace(params, blend=np.zeros(m_count))
-        problem = replace(problem, solve_globals=False, blend_free=model.parents[marker_joint] >= 0,
-                          blend_prior=BLEND_PRIOR)
+        blend_free = _skin_free(model, marker_joint)
+        params = replace(params, blend=np.zeros(blend_free.shape))
+        pairs, smooth = _skin_neighbours(model, params, marker_joint, blend_smoothing)
+        problem = replace(problem, solve_globals=False, blend_free=blend_free, blend_prior=BLEND_PRIOR,
+                          blend_pairs=pairs, blend_smooth=smooth)
         params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=tail_ftol)
         it2, ok2 = it2 + it3, ok2 and ok3
     # Report.
@@ -1097,6 +1182,10 @@ def solve_pose(spec: SkeletonSpec, kinematics: Kinematics, local_markers: LocalM
     model = kin.kinematic_model(spec, rotating=rotating, fixed=kinematics)
     local = np.asarray(local_markers.positions, dtype=np.float64)
     blend = None if local_markers.blend is None else np.asarray(local_markers.blend, dtype=np.float64)
+    if blend is not None and blend.shape != kin.skin_influences(model, marker_joint).shape:
+        raise InputError("local_markers.blend", f"expected skin weights of shape "
+                                                f"{kin.skin_influences(model, marker_joint).shape} (markers, "
+                                                f"influences of this skeleton), got {blend.shape}")
     if initial is None:
         start = Params(np.zeros((f_count, model.pose_size)), np.zeros(0), local,
                        np.broadcast_to(np.eye(3), (f_count, model.joint_count, 3, 3)).copy())

@@ -145,7 +145,7 @@ def _write_edited_rig(source: AssetLayout, folder: Path, body: Any, prov: Proven
     stage = skeleton_stage(rig["joint_paths"], list(body.data.parents), [body.reference], 0, frames,
                            body.kinematics.bone_translations, body.kinematics.axes, rest.base_translation,
                            rest.rotations, rest.angles, rig["marker_labels"], rig["marker_joints"],
-                           rig["local_markers"], {"edited": True}, rig["marker_blend"])
+                           rig["local_markers"], {"edited": True}, rig["marker_blend"], rig["marker_skin_joints"])
     edited = AssetLayout(folder)
     save_stage_atomically(stage, edited.skeleton_layer, prov)
     layer = cage_stage(body.cage_points, cage.faces, cage.joint_indices, cage.joint_weights, cage.st,

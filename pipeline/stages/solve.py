@@ -21,6 +21,8 @@ from pipeline.templates import joint_path
 
 NAME = "solve"
 MARKER_MODELS = ("blended", "rigid")
+SKIN_MODEL = "dual-quaternion:parent+children"
+"""The blended markers' form (:mod:`pipeline.core.kinematics`), part of the stage's provenance."""
 
 
 @dataclass(frozen=True)
@@ -31,12 +33,16 @@ class SolveConfig:
     # Cauchy at the least-squares fit's RMS: skin that lags its bone in a scan's extreme pose weighs less, which
     # moves the joint centres toward the true ones (docs/solve-accuracy.md, session 6).
     robust: str | None = "cauchy"
-    # "blended": the skeleton from rigid markers, then each marker's skin weight on its joint's parent with the
-    # skeleton held (docs/design.md, session 7); "rigid": the paper's markers only.
+    # "blended": the skeleton from rigid markers, then each marker's skin weights on its joint's parent and children
+    # (dual-quaternion blending) with the skeleton held (docs/design.md, sessions 7 and 8); "rigid": the paper's
+    # markers only.
     markers: str = "blended"
 
     def as_dict(self) -> dict:
-        return {"method": self.method, "robust": self.robust, "markers": self.markers}
+        # "skin" names the blended model's form, so a rig of an earlier form (session 7's one linear weight on the
+        # parent) is not taken for current.
+        skin = {"skin": SKIN_MODEL} if self.markers == "blended" else {}
+        return {"method": self.method, "robust": self.robust, "markers": self.markers, **skin}
 
 
 def loss_of(name: str | None) -> str | None:
@@ -81,13 +87,21 @@ def read_observations(session, layout):
     return obs, unused
 
 
-def _blend_by_joint(local) -> dict[str, list[float]]:
-    """Per joint, the median and the largest skin blend weight of its markers (empty for rigid markers)."""
+def _blend_by_joint(local, spec) -> dict[str, dict[str, list[float]]]:
+    """Per joint, per joint its markers' skin follows (its parent, its children), the median and the largest skin
+    blend weight of its markers (empty for rigid markers)."""
+    from pipeline.core.posesolve import skin_joints
+
     if local.blend is None:
         return {}
     joints = np.array(local.joints)
-    return {j: [float(np.median(local.blend[joints == j])), float(local.blend[joints == j].max())]
-            for j in dict.fromkeys(local.joints)}
+    names = np.array(skin_joints(spec, local.joints))
+    out: dict[str, dict[str, list[float]]] = {}
+    for j in dict.fromkeys(local.joints):
+        rows = joints == j
+        out[j] = {str(names[rows][0, c]): [float(np.median(local.blend[rows, c])), float(local.blend[rows, c].max())]
+                  for c in range(names.shape[1]) if names[rows][0, c] != j}
+    return out
 
 
 def _asymmetry_mm(local: np.ndarray, pairs: tuple[tuple[int, int], ...]) -> float:
@@ -114,7 +128,7 @@ def _provenance(context: StageContext, config: SolveConfig) -> Provenance:
 
 
 def run(context: StageContext, config: SolveConfig | None = None) -> StageReport:
-    from pipeline.core.posesolve import solve, with_mirrored_twins
+    from pipeline.core.posesolve import skin_joints, solve, with_mirrored_twins
     from pipeline.usd.skeleton import skeleton_stage
 
     config = config or SolveConfig()
@@ -152,7 +166,7 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
         "unused_markers": list(unused),
         "mirror_pairs": len(obs.mirror_pairs),
         "mirror_asymmetry_mm": _asymmetry_mm(result.local_markers.positions, obs.mirror_pairs),
-        "blend_by_joint": _blend_by_joint(result.local_markers),
+        "blend_by_joint": _blend_by_joint(result.local_markers, spec),
     }
     # The rig carries the unscanned side's markers too, mirrored, for motion capture (docs/design.md).
     local = with_mirrored_twins(result.local_markers, spec)
@@ -160,7 +174,8 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
     stage = skeleton_stage(
         [joint_path(spec.joints, n) for n in names], parents, result.scans, obs.reference, result.frames,
         result.kinematics.bone_translations, result.kinematics.axes, result.poses.base_translation,
-        result.poses.rotations, result.poses.angles, local.labels, local.joints, local.positions, report, local.blend)
+        result.poses.rotations, result.poses.angles, local.labels, local.joints, local.positions, report, local.blend,
+        None if local.blend is None else skin_joints(spec, local.joints))
     save_stage_atomically(stage, layout.skeleton_layer, prov)
     return StageReport(NAME, "ran", f"{len(result.scans)} scans, {len(obs.labels)} markers: residual RMS "
                                     f"{result.rms * 1000:.2f} mm, {result.iterations} iterations, "

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.errors import InputError
 from pipeline.usd.stage import new_stage
 
 
@@ -56,13 +57,16 @@ def skeleton_stage(joint_paths: Sequence[str], parents: Sequence[int], scans: Se
                    frames: np.ndarray, bone_translations: np.ndarray, axes: np.ndarray,
                    base_translation: np.ndarray, rotations: np.ndarray, angles: np.ndarray,
                    marker_labels: Sequence[str], marker_joints: Sequence[str], local_markers: np.ndarray,
-                   report: dict[str, Any], marker_blend: np.ndarray | None = None) -> Any:
+                   report: dict[str, Any], marker_blend: np.ndarray | None = None,
+                   marker_skin_joints: Sequence[Sequence[str]] | None = None) -> Any:
     """An in-memory stage holding the solved rig.
 
     ``frames (S, J, 4, 4)`` world frames of every joint in every scan (column-vector
     convention, metres); ``bone_translations``/``axes (J, 3)``; ``base_translation (S, 3)``,
     ``rotations (S, J, 4)`` (w, x, y, z), ``angles (S, J)`` radians; ``local_markers (M, 3)``;
-    ``marker_blend (M,)`` each marker's skin weight on its joint's parent (None: rigid markers, no attribute).
+    ``marker_blend (M, B)`` each marker's skin weights on the joints ``marker_skin_joints (M, B)`` (its joint's
+    parent and children, :func:`pipeline.core.kinematics.skin_influences`; None: rigid markers, no attributes),
+    written flat, row by row, as ``posable:markers:skinWeights`` and ``posable:markers:skinJoints``.
     """
     from pxr import Gf, Sdf, UsdSkel, Vt
 
@@ -84,8 +88,15 @@ def skeleton_stage(joint_paths: Sequence[str], parents: Sequence[int], scans: Se
     prim.CreateAttribute("posable:markers:positions", Sdf.ValueTypeNames.Point3dArray, custom=True).Set(
         Vt.Vec3dArray.FromNumpy(np.ascontiguousarray(local_markers, dtype=np.float64)))
     if marker_blend is not None:
-        prim.CreateAttribute("posable:markers:blend", Sdf.ValueTypeNames.DoubleArray, custom=True).Set(
-            Vt.DoubleArray(np.asarray(marker_blend, dtype=np.float64).tolist()))
+        weights = np.asarray(marker_blend, dtype=np.float64)
+        names = [str(n) for row in (marker_skin_joints or ()) for n in row]
+        if weights.ndim != 2 or weights.shape[0] != len(marker_labels) or len(names) != weights.size:
+            raise ValueError(f"marker_blend: expected ({len(marker_labels)}, B) weights and as many skin joints, got "
+                             f"{weights.shape} and {len(names)}")
+        prim.CreateAttribute("posable:markers:skinWeights", Sdf.ValueTypeNames.DoubleArray, custom=True).Set(
+            Vt.DoubleArray(weights.ravel().tolist()))
+        prim.CreateAttribute("posable:markers:skinJoints", Sdf.ValueTypeNames.TokenArray, custom=True).Set(
+            Vt.TokenArray(names))
     prim.SetCustomDataByKey("posable:solve", _typed(report))
 
     UsdSkel.BindingAPI.Apply(prim)
@@ -121,9 +132,9 @@ def _optional_array(prim: Any, name: str) -> np.ndarray | None:
 
 
 def read_skeleton(path: str | Path) -> dict[str, Any]:
-    """The solved rig as arrays: joint paths, kinematics, local markers (``marker_blend (M,)``: their skin blend
-    weights, None for a rig of rigid markers), and per scan its pose and ``frames (J, 4, 4)`` (world frames,
-    column-vector convention, double precision)."""
+    """The solved rig as arrays: joint paths, kinematics, local markers (``marker_blend (M, B)``: their skin blend
+    weights on the joints ``marker_skin_joints`` (M lists of B names), both None for a rig of rigid markers), and
+    per scan its pose and ``frames (J, 4, 4)`` (world frames, column-vector convention, double precision)."""
     from pxr import Usd, UsdSkel
 
     stage = Usd.Stage.Open(str(path))
@@ -136,11 +147,21 @@ def read_skeleton(path: str | Path) -> dict[str, Any]:
         "marker_labels": [str(t) for t in prim.GetAttribute("posable:markers:labels").Get()],
         "marker_joints": [str(t) for t in prim.GetAttribute("posable:markers:joints").Get()],
         "local_markers": np.asarray(prim.GetAttribute("posable:markers:positions").Get()),
-        "marker_blend": _optional_array(prim, "posable:markers:blend"),
+        "marker_blend": None, "marker_skin_joints": None,
         "report": dict(prim.GetCustomDataByKey("posable:solve") or {}),
         "bind": np.array([np.array(m).T for m in skel.GetBindTransformsAttr().Get()]),
         "scans": {},
     }
+    weights = _optional_array(prim, "posable:markers:skinWeights")
+    if weights is not None:
+        count = len(out["marker_labels"])
+        names = [str(t) for t in prim.GetAttribute("posable:markers:skinJoints").Get() or ()]
+        if count == 0 or weights.size % count or len(names) != weights.size:
+            raise InputError(path, f"posable:markers:skinWeights holds {weights.size} weights and skinJoints "
+                                   f"{len(names)} names for {count} markers: expected B of each per marker")
+        width = weights.size // count
+        out["marker_blend"] = weights.reshape(count, width)
+        out["marker_skin_joints"] = [names[m * width:(m + 1) * width] for m in range(count)]
     for anim_prim in stage.GetPrimAtPath("/Rig/Animations").GetChildren():
         rot = anim_prim.GetAttribute("posable:pose:rotations").Get()
         out["scans"][anim_prim.GetName()] = {
