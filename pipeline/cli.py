@@ -396,7 +396,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "skin that lags its bone and mislabelled markers weigh less); none: plain least squares")
     p.add_argument("--markers", choices=("blended", "rigid"), default="blended",
                    help="blended (default): once the skeleton is solved with rigid markers, each marker's skin "
-                        "weight on its joint's parent too, for IK that follows the skin; rigid: the paper's markers")
+                        "weights on its joint's parent and children too (dual-quaternion blending), for IK that "
+                        "follows the skin; rigid: the paper's markers")
     p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")
 
     p = add("evaluate", cmd_evaluate, "Measure an asset against a virtual session's ground truth.")

@@ -567,3 +567,22 @@ def test_virtual_session_skin_markers(spec, session, capsys):
     # skin the spine carries as much as the clavicle, two girdle scans): 20-25 mm off along the bone.
     assert abs(errors["upper arm"]) < 0.005 and abs(errors["forearm"]) < 0.005 and abs(errors["clavicle"]) < 0.035
     assert elbow_error < 0.008
+
+
+def test_a_weight_the_scans_leave_open_follows_its_neighbours(spec):
+    """A forearm marker seen only in the reference scan and one arm scan, which leave its weight open (one scan's
+    three coordinates for its position and weight): the smoothing between neighbouring markers' weights gives it its
+    neighbours' share of the elbow; without it the weight lands wherever that one scan's fit puts it."""
+    truth = _truth(seed=4, blend=BLENDED)
+    obs = truth.observations
+    forearm = [m for m, j in enumerate(obs.joints) if j == "l_forearm"]
+    positions = obs.positions.copy()
+    positions[2:, forearm[0]] = np.nan  # the reference (scan 0) and arm scan 1 only
+    obs = replace(obs, positions=positions)
+    rest = {}
+    for smoothing in (0.0, 1.0):
+        result = solve(spec, obs, blended=True, blend_smoothing=smoothing, blend_radius=0.5)
+        rest[smoothing] = result.local_markers.blend[forearm, 0]
+    # Measured: 0.53 against its neighbours' 0.30 without smoothing; 0.32 for all five with it.
+    assert abs(rest[1.0][0] - np.median(rest[1.0][1:])) < 0.05, rest
+    assert abs(rest[0.0][0] - np.median(rest[0.0][1:])) > 0.15, rest

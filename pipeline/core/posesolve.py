@@ -213,7 +213,8 @@ class SolveResult:
     solve together;
     ``seconds``: wall time; ``cost``: the objective's final value (half eq. 3's sum, robust loss
     applied, plus the mirror pairs' and the gauge and bone-prior terms; after the ``blended`` step, whose
-    kinematics are held, the blend prior's instead of the gauge's and the bone prior's);
+    kinematics are held, least squares plus the blend prior's and smoothing's instead of the gauge's and the bone
+    prior's);
     ``converged``: every solve met its tolerances (not its iteration or time limits).
     """
 
@@ -921,16 +922,16 @@ def _underdetermined(model: KinematicModel, obs: MarkerObservations, seen: NDArr
     return out
 
 
-def _skin_neighbours(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64], smoothing: float
-                     ) -> tuple[NDArray[np.int64], Array]:
-    """Pairs ``(R, 2)`` of markers on one joint within ``2 BLEND_RADIUS`` of each other at rest, and each pair's
-    residual weight ``(R,)``, metres per unit weight: ``smoothing exp(-(d / BLEND_RADIUS)^2)``."""
+def _skin_neighbours(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64], smoothing: float,
+                     radius: float) -> tuple[NDArray[np.int64], Array]:
+    """Pairs ``(R, 2)`` of markers on one joint within ``2 radius`` (metres) of each other at rest, and each pair's
+    residual weight ``(R,)``, metres per unit weight: ``smoothing exp(-(d / radius)^2)``."""
     rest = kin.rest_origins(model, params.glob)[marker_joint] + params.local
     a, b = np.triu_indices(len(marker_joint), k=1)
     d = np.linalg.norm(rest[a] - rest[b], axis=1)
-    near = (marker_joint[a] == marker_joint[b]) & (d < 2.0 * BLEND_RADIUS)
+    near = (marker_joint[a] == marker_joint[b]) & (d < 2.0 * radius)
     pairs = np.stack([a[near], b[near]], axis=1).astype(np.int64)
-    return pairs, smoothing * np.exp(-(d[near] / BLEND_RADIUS) ** 2)
+    return pairs, smoothing * np.exp(-(d[near] / radius) ** 2)
 
 
 def _skin_free(model: KinematicModel, marker_joint: NDArray[np.int64]) -> NDArray[np.bool_]:
@@ -947,8 +948,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
           *, robust_scale: float | None = None, outlier_threshold: float = 0.02, min_markers: int = 3,
           underdetermined: str = "error", bone_prior: float = 1.0, prior_rounds: int = 8,
           prior_decay: float = 0.25, prior_tolerance: float = 1e-4, mirror_weight: float = MIRROR_WEIGHT,
-          blended: bool = False, blend_smoothing: float = BLEND_SMOOTHING, max_iterations: int | None = None,
-          max_seconds: float | None = None
+          blended: bool = False, blend_smoothing: float = BLEND_SMOOTHING, blend_radius: float = BLEND_RADIUS,
+          max_iterations: int | None = None, max_seconds: float | None = None
           ) -> SolveResult:
     """Solve eq. 3 for kinematics, poses and local marker positions over all scans (§3.3).
 
@@ -983,8 +984,10 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     joint's parent and children (:mod:`pipeline.core.kinematics`; ``LocalMarkers.blend``) with the poses and local
     positions,
     under the weak pull :data:`BLEND_PRIOR` toward rigid and ``blend_smoothing`` (metres per unit weight, fading over
-    :data:`BLEND_RADIUS`) toward the weights of the same joint's markers nearby: the skeleton is the rigid model's,
-    the markers follow the skin better for IK (False: eq. 3's rigid markers throughout). ``max_iterations`` per
+    ``blend_radius`` metres) toward the weights of the same joint's markers nearby, in least squares (the robust
+    loss kept lagging skin off the joint centres; with the skeleton held, the weights are what should explain it):
+    the skeleton is the rigid model's, the markers follow the skin better for IK (False: eq. 3's rigid markers
+    throughout). ``max_iterations`` per
     solve (default 200 for LM, 20000 for L-BFGS-B) and ``max_seconds`` (both solves together)
     bound the work; hitting either leaves ``converged`` false.
 
@@ -1117,9 +1120,13 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     if blended:
         blend_free = _skin_free(model, marker_joint)
         params = replace(params, blend=np.zeros(blend_free.shape))
-        pairs, smooth = _skin_neighbours(model, params, marker_joint, blend_smoothing)
+        pairs, smooth = _skin_neighbours(model, params, marker_joint, blend_smoothing, blend_radius)
         problem = replace(problem, solve_globals=False, blend_free=blend_free, blend_prior=BLEND_PRIOR,
                           blend_pairs=pairs, blend_smooth=smooth)
+        # Least squares: the robust loss kept lagging skin from pulling the joint centres, and the skeleton is held
+        # now; the weights are what should explain that skin, so it counts in full (measured, seed 1's quick
+        # session: arm scans 4.5 -> 1.8 mm, two forearm markers near the elbow had stayed 40-48 mm off).
+        problem = replace(problem, robust=None)
         params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=tail_ftol)
         it2, ok2 = it2 + it3, ok2 and ok3
     # Report.

@@ -55,6 +55,7 @@ class Region:
 HAND = ("wrist.L", "metacarpal1.L", "metacarpal2.L", "metacarpal3.L", "metacarpal4.L")
 UPPER_ARM = ("upperarm01.L", "upperarm02.L")
 FOREARM = ("lowerarm01.L", "lowerarm02.L")
+ARM_CHAIN = ("clavicle.L", "shoulder01.L", *UPPER_ARM)
 # Counts sum to 48 (arm and shoulder) and 90 (torso), as in §2.3.
 ARM_SHOULDER_REGIONS = (
     Region("l_wrist", HAND, "LHND", 8, other=FOREARM, max_other=0.1, max_flat_cos=0.6),
@@ -68,7 +69,10 @@ ARM_SHOULDER_REGIONS = (
 TORSO_REGIONS = (
     Region("base", ("spine05", "root", "pelvis.L", "pelvis.R"), "PELV", 24, paired=True),
     Region("waist", ("spine04", "spine03"), "WAIS", 34, paired=True),
-    Region("abdomen", ("spine02", "spine01", "breast.L", "breast.R"), "ABDO", 32, paired=True),
+    # The torso scans hold the arms still: skin the arm's chain carries (the armpit, the top of the chest) would
+    # follow an arm the solve never sees it follow, so it gets no torso marker, as the chest's get none.
+    Region("abdomen", ("spine02", "spine01", "breast.L", "breast.R"), "ABDO", 32, other=ARM_CHAIN, max_other=0.1,
+           paired=True),
 )
 
 MARKER_COLOURS = {
