@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.core.dualquat import blend_points
+from pipeline.core.dualquat import PointBlend, blend_points
 from pipeline.core.rotations import matrix_to_quat, quat_to_matrix
 
 if TYPE_CHECKING:
@@ -338,7 +338,7 @@ def rest_origins(model: KinematicModel, glob: Array) -> Array:
 
 
 def _skin_blend(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64], rot: Array, origin: Array
-                ) -> tuple[object, NDArray[np.int64], Array]:
+                ) -> tuple[PointBlend, NDArray[np.int64], Array]:
     """The dual-quaternion blend of skin-blended markers (the module docstring): the
     :class:`~pipeline.core.dualquat.PointBlend` over influences ``(M, 1 + B)`` (own joint first), those influences,
     and the rest origins ``(J, 3)``."""

@@ -982,14 +982,12 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     many observations' worth), which puts the midline where the paint is symmetric (0: the pairs are ignored;
     docs/design.md). ``blended``: after all that, with the kinematics held, solve each marker's skin weights on its
     joint's parent and children (:mod:`pipeline.core.kinematics`; ``LocalMarkers.blend``) with the poses and local
-    positions,
-    under the weak pull :data:`BLEND_PRIOR` toward rigid and ``blend_smoothing`` (metres per unit weight, fading over
-    ``blend_radius`` metres) toward the weights of the same joint's markers nearby, in least squares (the robust
-    loss kept lagging skin off the joint centres; with the skeleton held, the weights are what should explain it):
-    the skeleton is the rigid model's, the markers follow the skin better for IK (False: eq. 3's rigid markers
-    throughout). ``max_iterations`` per
-    solve (default 200 for LM, 20000 for L-BFGS-B) and ``max_seconds`` (both solves together)
-    bound the work; hitting either leaves ``converged`` false.
+    positions, under the weak pull :data:`BLEND_PRIOR` toward rigid and ``blend_smoothing`` (metres per unit
+    weight, fading over ``blend_radius`` metres) toward the weights of the same joint's markers nearby, in least
+    squares (the robust loss kept lagging skin off the joint centres; with the skeleton held, the weights are what
+    should explain it): the skeleton is the rigid model's, the markers follow the skin better for IK (False: eq. 3's
+    rigid markers throughout). ``max_iterations`` per solve (default 200 for LM, 20000 for L-BFGS-B) and
+    ``max_seconds`` (both solves together) bound the work; hitting either leaves ``converged`` false.
 
     InputErrors: no reference scan, a marker never seen, a marker on an unknown joint, a scan
     whose data set has no locks, an underdetermined joint (see above), a mirror pair that is not two markers on
