@@ -68,19 +68,14 @@ class PointBlend:
     d_point: Array
 
 
-def blend_points(rotations: Array, translations: Array, weights: Array, points: Array) -> PointBlend:
-    """Dual-quaternion blend of ``K`` rigid motions at each point (the module docstring), with derivatives.
-
-    ``rotations (..., K, 4)`` unit quaternions, ``translations (..., K, 3)`` metres, ``weights (..., K)`` (any real
-    weights whose blended quaternion is not zero; skinning uses non-negative ones summing to 1), ``points (..., 3)``
-    rest positions, metres; leading dimensions broadcast.
-    """
+def _blend_parts(rotations: Array, translations: Array, weights: Array, points: Array) -> tuple[Array, ...]:
+    """The blend's pieces: aligned ``q (..., K, 4)``, pure ``u (..., K, 4)``, ``e_k``, ``w``, ``b``, ``e``, pure
+    ``p``, ``b . b (..., 1)``, ``h = b p + 2 e`` and ``g = h b*``."""
     q = np.asarray(rotations, dtype=np.float64)
     sign = np.where(np.sum(q * q[..., :1, :], axis=-1) < 0.0, -1.0, 1.0)
     q = q * sign[..., None]  # onto influence 0's hemisphere: the short way round between them
-    u = np.asarray(translations, dtype=np.float64)
+    pure_u = _pure(np.asarray(translations, dtype=np.float64))
     w = np.asarray(weights, dtype=np.float64)
-    pure_u = _pure(u)
     e_k = 0.5 * hamilton_product(pure_u, q)
     b = np.einsum("...k,...kq->...q", w, q)
     e = np.einsum("...k,...kq->...q", w, e_k)
@@ -88,11 +83,26 @@ def blend_points(rotations: Array, translations: Array, weights: Array, points: 
     b, e, p = np.broadcast_arrays(b, e, p)
     n2 = np.sum(b * b, axis=-1)[..., None]
     h = hamilton_product(b, p) + 2.0 * e
-    b_conj = b * np.array([1.0, -1.0, -1.0, -1.0])
-    g = hamilton_product(h, b_conj)
-    position = g[..., 1:] / n2
+    g = hamilton_product(h, b * np.array([1.0, -1.0, -1.0, -1.0]))
+    return q, pure_u, e_k, w, b, p, n2, h, g
 
-    right_bc = right_matrix(b_conj)
+
+def blended_points(rotations: Array, translations: Array, weights: Array, points: Array) -> Array:
+    """The positions ``(..., 3)`` metres of :func:`blend_points`, without the derivatives."""
+    *_, n2, _, g = _blend_parts(rotations, translations, weights, points)
+    return g[..., 1:] / n2
+
+
+def blend_points(rotations: Array, translations: Array, weights: Array, points: Array) -> PointBlend:
+    """Dual-quaternion blend of ``K`` rigid motions at each point (the module docstring), with derivatives.
+
+    ``rotations (..., K, 4)`` unit quaternions, ``translations (..., K, 3)`` metres, ``weights (..., K)`` (any real
+    weights whose blended quaternion is not zero; skinning uses non-negative ones summing to 1), ``points (..., 3)``
+    rest positions, metres; leading dimensions broadcast.
+    """
+    q, pure_u, e_k, w, b, p, n2, h, g = _blend_parts(rotations, translations, weights, points)
+    position = g[..., 1:] / n2
+    right_bc = right_matrix(b * np.array([1.0, -1.0, -1.0, -1.0]))
     # dc/db and dc/de, (..., 3, 4): g = h b*, h = b p + 2 e, c = vec(g) / (b . b).
     dg_db = right_bc @ right_matrix(p) + left_matrix(h) @ _CONJUGATE
     dc_db = dg_db[..., 1:, :] / n2[..., None] - 2.0 * position[..., :, None] * b[..., None, :] / n2[..., None]

@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.core.dualquat import PointBlend, blend_points
+from pipeline.core.dualquat import PointBlend, blend_points, blended_points
 from pipeline.core.rotations import matrix_to_quat, quat_to_matrix
 
 if TYPE_CHECKING:
@@ -310,7 +310,7 @@ def marker_positions(model: KinematicModel, params: Params, marker_joint: NDArra
     rot, origin = joint_frames(model, params)
     if params.blend is None:
         return origin[:, marker_joint] + np.einsum("smij,mj->smi", rot[:, marker_joint], params.local)
-    return _skin_blend(model, params, marker_joint, rot, origin)[0].position
+    return _skin_blend(model, params, marker_joint, rot, origin, derivatives=False)[0]
 
 
 def skin_influences(model: KinematicModel, marker_joint: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -337,11 +337,11 @@ def rest_origins(model: KinematicModel, glob: Array) -> Array:
     return out
 
 
-def _skin_blend(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64], rot: Array, origin: Array
-                ) -> tuple[PointBlend, NDArray[np.int64], Array]:
+def _skin_blend(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64], rot: Array, origin: Array,
+                derivatives: bool = True) -> tuple[PointBlend | Array, NDArray[np.int64], Array]:
     """The dual-quaternion blend of skin-blended markers (the module docstring): the
-    :class:`~pipeline.core.dualquat.PointBlend` over influences ``(M, 1 + B)`` (own joint first), those influences,
-    and the rest origins ``(J, 3)``."""
+    :class:`~pipeline.core.dualquat.PointBlend` over influences ``(M, 1 + B)`` (own joint first; without
+    ``derivatives``, the positions ``(S, M, 3)`` alone), those influences, and the rest origins ``(J, 3)``."""
     rest = rest_origins(model, params.glob)
     influence = np.concatenate([marker_joint[:, None], skin_influences(model, marker_joint)], axis=1)
     quats = matrix_to_quat(rot)  # (S, J, 4)
@@ -349,7 +349,8 @@ def _skin_blend(model: KinematicModel, params: Params, marker_joint: NDArray[np.
     blend = np.asarray(params.blend, dtype=np.float64)
     weights = np.concatenate([1.0 - blend.sum(axis=1, keepdims=True), blend], axis=1)
     points = rest[marker_joint] + params.local
-    return blend_points(quats[:, influence], moved[:, influence], weights, points), influence, rest
+    kernel = blend_points if derivatives else blended_points
+    return kernel(quats[:, influence], moved[:, influence], weights, points), influence, rest
 
 
 @dataclass(frozen=True)
@@ -370,19 +371,21 @@ class MarkerJacobian:
     d_blend: Array | None = None
 
 
-def marker_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64]) -> MarkerJacobian:
+def marker_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64],
+                    with_global: bool = True) -> MarkerJacobian:
     """Marker positions and their analytic derivatives with respect to ``q``, ``k``, ``m`` (and the blend weights).
 
     Rotation vectors (chart ``C``, vector ``w``): ``d c / d w_k = u_k x (c - p_j)`` with ``u_k``
     the ``k``-th column of ``R_j J_r(w)``. Angles: ``d c / d theta = (R_parent a) x (c - p_j)``.
     Translations: ``d c / d t_j = R_parent trans_map[j]`` for markers under ``j``. Axes, from
     Rodrigues' formula: ``d (R(a, theta) v) / d a = -sin(theta) [v]x + (1 - cos(theta)) (a v^T + (a.v) I)``.
-    A skin-blended marker is the chain rule through its blend (:func:`_skin_jacobian`).
+    A skin-blended marker is the chain rule through its blend (:func:`_skin_jacobian`). ``with_global`` False: the
+    global block is left zero (a solve that holds the kinematics does not read it).
     """
     axes, d_axes = joint_axes(model, params.glob)
     rot, origin = joint_frames(model, params)
     if params.blend is not None:
-        return _skin_jacobian(model, params, marker_joint, rot, origin, axes, d_axes)
+        return _skin_jacobian(model, params, marker_joint, rot, origin, axes, d_axes, with_global)
     rot_m = rot[:, marker_joint]
     rigid = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot_m, params.local)
     d_pose, d_global = _chain_derivatives(model, params, rot, origin, axes, d_axes, marker_joint, rigid)
@@ -466,7 +469,7 @@ def _frame_rates(model: KinematicModel, params: Params, rot: Array, origin: Arra
 
 
 def _skin_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray[np.int64], rot: Array,
-                   origin: Array, axes: Array, d_axes: Array) -> MarkerJacobian:
+                   origin: Array, axes: Array, d_axes: Array, with_global: bool) -> MarkerJacobian:
     """:func:`marker_jacobian` for skin-blended markers: the chain rule through the blend's derivatives.
 
     Influence ``k``'s motion ``A_k(p) = R_k p + (p_k - R_k r_k)`` turns at the rate ``phi`` of its frame and
@@ -495,7 +498,7 @@ def _skin_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray[
         return out
 
     d_pose = chained(turn_p, move_p, None)
-    d_global = chained(turn_g, move_g, d_rest)
+    d_global = chained(turn_g, move_g, d_rest) if with_global else np.zeros((*d_pose.shape[:3], model.global_size))
     d_blend = skin.d_weight[..., 1:] - skin.d_weight[..., :1]
     return MarkerJacobian(skin.position, d_pose, d_global, np.broadcast_to(skin.d_point, (*d_pose.shape[:2], 3, 3)),
                           d_blend)

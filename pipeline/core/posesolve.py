@@ -319,7 +319,7 @@ class _Terms:
 
 def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
     if jacobian:
-        jac = kin.marker_jacobian(problem.model, params, problem.marker_joint)
+        jac = kin.marker_jacobian(problem.model, params, problem.marker_joint, with_global=problem.solve_globals)
         positions = jac.positions
     else:
         jac = None
