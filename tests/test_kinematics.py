@@ -117,6 +117,11 @@ def test_blended_marker_jacobian_matches_finite_differences(spec):
         numeric = (positions(blend=blend + step) - positions(blend=blend - step)) / (2 * H)
         worst = max(worst, _relative_error(numeric, jac.d_blend[..., c]))
     assert worst < 1e-6, worst
+    # A solve that holds the kinematics skips the global block; everything else is the same.
+    held = kin.marker_jacobian(model, params, marker_joint, with_global=False)
+    for block in ("positions", "d_pose", "d_local", "d_blend"):
+        np.testing.assert_array_equal(getattr(held, block), getattr(jac, block))
+    assert not held.d_global.any()
     np.testing.assert_allclose(positions(blend=np.zeros_like(blend)), kin.marker_positions(model, rigid, marker_joint),
                                atol=1e-12)
     # Weight 1 on the parent: the marker rides on its parent, at its local position plus its joint's bone translation.

@@ -428,11 +428,11 @@ def _chain_derivatives(model: KinematicModel, params: Params, rot: Array, origin
     return d_pose, d_global
 
 
-def _frame_rates(model: KinematicModel, params: Params, rot: Array, origin: Array, axes: Array, d_axes: Array
-                 ) -> tuple[Array, Array, Array, Array]:
-    """How every joint's frame moves with every parameter: world rotation rates ``(S, J, 3, N)`` (radians per unit)
-    and origin rates ``(S, J, 3, N)`` (metres per unit), first for the ``P`` pose entries, then for the ``K``
-    global ones (``N`` each)."""
+def _frame_rates(model: KinematicModel, params: Params, rot: Array, origin: Array, axes: Array, d_axes: Array,
+                 with_global: bool = True) -> tuple[Array, Array, Array, Array]:
+    """How every joint's frame moves with every parameter: its world rotation rate (radians per unit) and origin
+    rate (metres per unit), ``(S, J, 3, P)`` each for the pose entries, then ``(S, J, 3, K)`` each for the global
+    ones (left zero without ``with_global``)."""
     s_count, j_count = rot.shape[:2]
     turn_p = np.zeros((s_count, j_count, 3, model.pose_size))
     move_p = np.zeros_like(turn_p)
@@ -455,10 +455,10 @@ def _frame_rates(model: KinematicModel, params: Params, rot: Array, origin: Arra
                     slice(o, o + 3))
         elif model.rot_size[j] == 1:
             turning(under, j, (rot[:, parent] @ axes[j])[..., None], turn_p, move_p, slice(o, o + 1))
-        if model.trans_offset[j] >= 0:
+        if with_global and model.trans_offset[j] >= 0:
             o = model.trans_offset[j]
             move_g[:, under, :, o:o + 3] += (rot[:, parent] @ model.trans_map[j])[:, None]
-        if model.axis_offset[j] >= 0 and model.rot_size[j] == 1:
+        if with_global and model.axis_offset[j] >= 0 and model.rot_size[j] == 1:
             # d/da of R(a, theta) for a tangent d_a: the left rotation rate sin(theta) d_a + (1 - cos(theta)) a x d_a.
             o = model.axis_offset[j]
             theta = params.pose[:, model.rot_offset[j]][:, None, None]
@@ -477,7 +477,7 @@ def _skin_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray[
     move); the rest point ``r_j + m`` moves with ``dr_j`` and ``dm``.
     """
     skin, influence, rest = _skin_blend(model, params, marker_joint, rot, origin)
-    turn_p, move_p, turn_g, move_g = _frame_rates(model, params, rot, origin, axes, d_axes)
+    turn_p, move_p, turn_g, move_g = _frame_rates(model, params, rot, origin, axes, d_axes, with_global)
     rest_world = np.einsum("sjik,jk->sji", rot, rest)  # R_k r_k, (S, J, 3)
     # Rest-origin rates (J, 3, K): a bone translation moves the rest origins of every joint under it.
     d_rest = np.zeros((model.joint_count, 3, model.global_size))
