@@ -375,57 +375,27 @@ def marker_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray
                     with_global: bool = True) -> MarkerJacobian:
     """Marker positions and their analytic derivatives with respect to ``q``, ``k``, ``m`` (and the blend weights).
 
-    Rotation vectors (chart ``C``, vector ``w``): ``d c / d w_k = u_k x (c - p_j)`` with ``u_k``
-    the ``k``-th column of ``R_j J_r(w)``. Angles: ``d c / d theta = (R_parent a) x (c - p_j)``.
-    Translations: ``d c / d t_j = R_parent trans_map[j]`` for markers under ``j``. Axes, from
-    Rodrigues' formula: ``d (R(a, theta) v) / d a = -sin(theta) [v]x + (1 - cos(theta)) (a v^T + (a.v) I)``.
-    A skin-blended marker is the chain rule through its blend (:func:`_skin_jacobian`). ``with_global`` False: the
-    global block is left zero (a solve that holds the kinematics does not read it).
+    Every entry turns and moves the joint frames under it (:func:`_frame_rates`); a marker carried rigidly by joint
+    ``j`` moves with ``j``'s frame, ``d c = phi_j x (c - p_j) + d p_j`` (:func:`_carried`). A skin-blended marker is
+    the chain rule through its blend (:func:`_skin_jacobian`). ``with_global`` False: the global block is left zero
+    (a solve that holds the kinematics does not read it).
     """
     axes, d_axes = joint_axes(model, params.glob)
     rot, origin = joint_frames(model, params)
     if params.blend is not None:
         return _skin_jacobian(model, params, marker_joint, rot, origin, axes, d_axes, with_global)
     rot_m = rot[:, marker_joint]
-    rigid = origin[:, marker_joint] + np.einsum("smij,mj->smi", rot_m, params.local)
-    d_pose, d_global = _chain_derivatives(model, params, rot, origin, axes, d_axes, marker_joint, rigid)
-    return MarkerJacobian(rigid, d_pose, d_global, rot_m)
+    offset = np.einsum("smij,mj->smi", rot_m, params.local)  # the marker from its joint's origin, world axes
+    turn_p, move_p, turn_g, move_g = _frame_rates(model, params, rot, origin, axes, d_axes, with_global)
+    d_pose = _carried(turn_p[:, marker_joint], move_p[:, marker_joint], offset)
+    d_global = _carried(turn_g[:, marker_joint], move_g[:, marker_joint], offset)
+    return MarkerJacobian(origin[:, marker_joint] + offset, d_pose, d_global, rot_m)
 
 
-def _chain_derivatives(model: KinematicModel, params: Params, rot: Array, origin: Array, axes: Array, d_axes: Array,
-                       marker_joint: NDArray[np.int64], positions: Array) -> tuple[Array, Array]:
-    """``d_pose (S, M, 3, P)`` and ``d_global (S, M, 3, K)`` of points ``positions (S, M, 3)`` rigidly carried by
-    each marker's joint."""
-    s_count, m_count = params.pose.shape[0], len(marker_joint)
-    d_pose = np.zeros((s_count, m_count, 3, model.pose_size))
-    d_pose[:, :, :, BASE_TRANSLATION] = np.eye(3)
-    d_global = np.zeros((s_count, m_count, 3, model.global_size))
-    for j in range(model.joint_count):
-        hit = np.flatnonzero(model.below[j, marker_joint])
-        if hit.size == 0:
-            continue
-        parent = model.parents[j]
-        rel = positions[:, hit] - origin[:, j, None]  # (S, H, 3) marker relative to the joint, world axes
-        o = model.rot_offset[j]
-        if model.rot_size[j] == 3:
-            u = rot[:, j] @ so3_right_jacobian(params.pose[:, o:o + 3])  # (S, 3, 3) columns: world axes
-            cols = np.cross(np.swapaxes(u, 1, 2)[:, None, :, :], rel[:, :, None, :])  # (S, H, 3 dofs, 3)
-            d_pose[:, hit, :, o:o + 3] = np.swapaxes(cols, 2, 3)
-        elif model.rot_size[j] == 1:
-            u = rot[:, parent] @ axes[j]  # (S, 3)
-            d_pose[:, hit, :, o:o + 1] = np.cross(u[:, None, :], rel)[..., None]
-        if model.trans_offset[j] >= 0:
-            o = model.trans_offset[j]
-            d_global[:, hit, :, o:o + 3] += (rot[:, parent] @ model.trans_map[j])[:, None]
-        if model.axis_offset[j] >= 0 and model.rot_size[j] == 1:
-            o = model.axis_offset[j]
-            theta = params.pose[:, model.rot_offset[j]][:, None, None, None]
-            v = np.einsum("sji,shj->shi", rot[:, j], rel)  # the marker in the joint's own frame
-            a = axes[j]
-            d_rot_v = (-np.sin(theta) * skew(v)
-                       + (1.0 - np.cos(theta)) * (a[:, None] * v[:, :, None, :] + (v @ a)[..., None, None] * np.eye(3)))
-            d_global[:, hit, :, o:o + 2] += rot[:, parent][:, None] @ (d_rot_v @ d_axes[j])
-    return d_pose, d_global
+def _carried(turn: Array, move: Array, offset: Array) -> Array:
+    """Rates ``(..., 3, N)`` of points at ``offset (..., 3)`` from frames that turn at ``turn (..., 3, N)`` and whose
+    origins move at ``move (..., 3, N)``: ``move + turn x offset``, column by column."""
+    return move + np.swapaxes(np.cross(np.swapaxes(turn, -1, -2), offset[..., None, :]), -1, -2)
 
 
 def _frame_rates(model: KinematicModel, params: Params, rot: Array, origin: Array, axes: Array, d_axes: Array,
@@ -486,7 +456,7 @@ def _skin_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray[
         d_rest[model.below[j], :, o:o + 3] += model.trans_map[j]
 
     def chained(turn: Array, move: Array, d_r: Array | None) -> Array:
-        shift = move + np.cross(rest_world[..., None, :], np.swapaxes(turn, 2, 3)).swapaxes(2, 3)  # - phi x R_k r_k
+        shift = _carried(turn, move, -rest_world)  # the motion's translation, p_k - R_k r_k
         if d_r is not None:
             shift = shift - rot @ d_r[None]
         out = np.zeros((*skin.position.shape, turn.shape[-1]))

@@ -314,7 +314,7 @@ class _Terms:
     side_jacobian: Array  # (G, K)
     mirror: Array  # (Q, 3) the mirror pairs' residuals, sqrt(weight) (m_a - X m_b), metres
     blend: Array | None  # (M, B) the blend weights the terms were evaluated at
-    smooth: Array  # (R, B) the blend pairs' residuals, smooth (w_a - w_b), metres (0 where a weight is held)
+    smooth: Array  # (R, B) the blend pairs' residuals, smooth (w_a - w_b), metres
 
 
 def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
@@ -340,9 +340,8 @@ def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
     smooth = np.zeros((0, 0))
     if problem.blend_free is not None and params.blend is not None:
         cost += 0.5 * problem.blend_prior ** 2 * float(np.sum(params.blend * params.blend))
-        a, b = problem.blend_pairs.T
-        smooth = np.where(problem.blend_free[a] & problem.blend_free[b],
-                          problem.blend_smooth[:, None] * (params.blend[a] - params.blend[b]), 0.0)
+        a, b = problem.blend_pairs.T  # one joint's markers: the same columns are solved for both, the others 0
+        smooth = problem.blend_smooth[:, None] * (params.blend[a] - params.blend[b])
         cost += 0.5 * float(np.sum(smooth * smooth))
     return _Terms(cost, residual, weight, jac, side, side_jac, mirror, params.blend, smooth)
 
@@ -493,6 +492,13 @@ def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
     return _Normal(u, g_pose, w, v, g_shared, groups)
 
 
+def _local_columns(problem: _Problem, free_m: NDArray[np.int64], k_count: int) -> NDArray[np.int64]:
+    """``(M,)``: the first shared column of each free marker's local block (-1 for a marker that is not free)."""
+    column = np.full(len(problem.marker_joint), -1)
+    column[free_m] = k_count + _marker_width(problem) * np.arange(free_m.size)
+    return column
+
+
 def _add_mirror_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64], k_count: int, v: Array,
                       g_shared: Array) -> None:
     """Add the mirror pairs' rows to the shared normal equations ``v`` and ``g_shared`` (in place).
@@ -500,8 +506,7 @@ def _add_mirror_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64
     Each pair's residual ``sqrt(weight) (m_a - X m_b)`` couples two markers' local blocks and nothing else; a
     marker that is not free contributes no column (its position is a constant of the row).
     """
-    column = np.full(len(problem.marker_joint), -1)
-    column[free_m] = k_count + _marker_width(problem) * np.arange(free_m.size)
+    column = _local_columns(problem, free_m, k_count)
     weight = problem.mirror_weight * problem.local_scale ** 2
     root = np.sqrt(problem.mirror_weight) * problem.local_scale
     for (a, b), r in zip(problem.mirror_pairs, terms.mirror, strict=True):
@@ -520,25 +525,22 @@ def _add_mirror_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64
 def _add_smooth_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64], k_count: int, v: Array,
                       g_shared: Array) -> None:
     """Add the blend pairs' rows (``_Problem.blend_pairs``) to the shared normal equations (in place): each couples
-    the same weight column of two markers' local blocks."""
+    the same weight column of two markers' local blocks; a weight held in this step is a constant of the row."""
     if problem.blend_free is None or not len(problem.blend_pairs):
         return
-    width = _marker_width(problem)
-    column = np.full(len(problem.marker_joint), -1)
-    column[free_m] = k_count + width * np.arange(free_m.size)
+    column = _local_columns(problem, free_m, k_count)
+    offsets = 3 + np.arange(problem.blend_free.shape[1])
+    # (M, B): each weight's shared column, -1 where the marker or the weight is held
+    weight_column = np.where(problem.blend_free & (column[:, None] >= 0), column[:, None] + offsets, -1)
     for (a, b), smooth, r in zip(problem.blend_pairs, problem.blend_smooth, terms.smooth, strict=True):
-        ca, cb = column[a], column[b]
-        if ca < 0 or cb < 0:
-            continue
-        shared = np.flatnonzero(problem.blend_free[a] & problem.blend_free[b])
-        ia, ib = ca + 3 + shared, cb + 3 + shared
-        weight = (smooth * problem.local_scale) ** 2
-        v[ia, ia] += weight
-        v[ib, ib] += weight
-        v[ia, ib] -= weight
-        v[ib, ia] -= weight
-        g_shared[ia] += smooth * problem.local_scale * r[shared]
-        g_shared[ib] -= smooth * problem.local_scale * r[shared]
+        root = smooth * problem.local_scale
+        ca, cb = weight_column[a], weight_column[b]
+        for mine, other, sign in ((ca, cb, 1.0), (cb, ca, -1.0)):
+            on = mine >= 0
+            v[mine[on], mine[on]] += root ** 2
+            g_shared[mine[on]] += sign * root * r[on]
+            both = on & (other >= 0)
+            v[mine[both], other[both]] -= root ** 2
 
 
 def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float] | None:
@@ -639,6 +641,18 @@ def _split_shared(problem: _Problem, d_shared: Array) -> tuple[Array, Array]:
     return (d_shared[:k_count] if k_count else np.zeros(problem.model.global_size)), d_local
 
 
+def _at_bounds_held(problem: _Problem, terms: _Terms) -> _Problem:
+    """``problem`` with the blend weights that sit at 0 or 1 and that the gradient pushes further out held for one
+    step (an active set): a Gauss-Newton step taken through them and clipped back would be one its quadratic model
+    did not predict, and Levenberg-Marquardt would shrink every other unknown's step for it."""
+    if problem.blend_free is None or terms.blend is None:
+        return problem
+    gradient = _gradient(problem, terms)[2][:, 3:]
+    w = terms.blend
+    pushed = ((w <= 0.0) & (gradient > 0.0)) | ((w >= 1.0) & (gradient < 0.0))
+    return replace(problem, blend_free=problem.blend_free & ~pushed)
+
+
 def _levenberg_marquardt(problem: _Problem, params: Params, max_iterations: int, deadline: float,
                          ftol: float = 1e-10, xtol: float = 1e-12) -> tuple[Params, int, bool]:
     """Minimise the problem's cost from ``params``; returns (params, iterations, converged).
@@ -651,7 +665,8 @@ def _levenberg_marquardt(problem: _Problem, params: Params, max_iterations: int,
     terms = _terms(problem, params, jacobian=True)
     lam, nu = 1e-3, 2.0
     for iteration in range(1, max_iterations + 1):
-        normal = _normal_equations(problem, terms)
+        step_problem = _at_bounds_held(problem, terms)
+        normal = _normal_equations(step_problem, terms)
         while True:
             step = _damped_step(normal, lam)
             if step is None:
@@ -660,8 +675,8 @@ def _levenberg_marquardt(problem: _Problem, params: Params, max_iterations: int,
             d_pose, d_shared, predicted = step
             if predicted <= 1e-300 or terms.cost <= 1e-30:
                 return params, iteration, True
-            d_glob, d_local = _split_shared(problem, d_shared)
-            trial = _moved(problem, params, d_pose, d_glob, d_local)
+            d_glob, d_local = _split_shared(step_problem, d_shared)
+            trial = _moved(step_problem, params, d_pose, d_glob, d_local)
             trial_cost = _terms(problem, trial, jacobian=False).cost
             gain = (terms.cost - trial_cost) / predicted
             if gain > 0.0:
