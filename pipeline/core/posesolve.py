@@ -83,6 +83,10 @@ RADIAN_RANGE = np.pi
 BLEND_PRIOR = 0.01
 """Metres of residual per unit of a marker's blend weight (:func:`solve` with ``blended``): a weak pull toward the
 rigid marker, so a weight the scans do not decide (a joint that never turns) stays at zero."""
+WEIGHT_FTOL = 1e-6
+"""The weight step's stopping tolerance (:func:`solve` with ``blended``): relative decrease per iteration. Weights
+meeting their bounds converge linearly; on the paper session's true markers 1e-8 took 200 iterations (45 s) for
+0.0007 mm of residual over 1e-6's 26, and on its labelled markers both end at the same 1.886 mm."""
 BLEND_SMOOTHING = 0.1
 """Metres of residual per unit difference between the blend weights of two markers of one joint at the same place
 (:func:`solve` with ``blended``; it fades with their distance over :data:`BLEND_RADIUS`): skin weights vary
@@ -1140,7 +1144,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         # now; the weights are what should explain that skin, so it counts in full (measured, seed 1's quick
         # session: arm scans 4.5 -> 1.8 mm, two forearm markers near the elbow had stayed 40-48 mm off).
         problem = replace(problem, robust=None)
-        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=tail_ftol)
+        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=WEIGHT_FTOL)
         it2, ok2 = it2 + it3, ok2 and ok3
     # Report.
     final = _terms(problem, params, jacobian=False)
