@@ -79,8 +79,9 @@ def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
         "solve.machine": f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPUs".strip(),
     }
     out |= _figures("solve.lm", lm) | _figures("solve.lm_cauchy", lm_cauchy) | _figures("solve.lm_stage", lm_stage)
-    out["solve.lm_cauchy.seconds_vs_lm"] = round(lm_cauchy.seconds / lm.seconds, 2)
-    out["solve.lm_stage.seconds_vs_lm"] = round(lm_stage.seconds / lm.seconds, 2)
+    for key, result in (("lm_cauchy", lm_cauchy), ("lm_stage", lm_stage)):  # each beside this process's own LM
+        out[f"solve.{key}.lm_seconds"] = round(lm.seconds, 3)
+        out[f"solve.{key}.seconds_vs_lm"] = round(result.seconds / lm.seconds, 2)
     if lm_only:
         return out
     lbfgsb = solve(spec, obs, method="lbfgsb", underdetermined="allow", max_seconds=lbfgsb_seconds)

@@ -236,16 +236,20 @@ def test_the_prior_holds_only_what_the_markers_leave_open(spec):
     assert np.abs(true_sum - chain(model.default_translations)[0]).max() > 0.01  # the template alone is far off
 
 
-def test_both_methods_reach_the_same_minimum(spec):
+@pytest.mark.parametrize("robust", [None, "cauchy"])
+def test_both_methods_reach_the_same_minimum(spec, robust):
     truth = _truth(seed=2, datasets=("arm", "shoulder", "torso"), noise=0.001)  # small: L-BFGS-B is slow
-    # One fixed objective (the prior at the template: no re-centred rounds, where L-BFGS-B crawls).
-    lm = solve(spec, truth.observations, method="lm", prior_rounds=0)
-    lbfgsb = solve(spec, truth.observations, method="lbfgsb", prior_rounds=0)
+    # One fixed objective (the prior at the template: no re-centred rounds, where L-BFGS-B crawls). With the Cauchy
+    # loss, LM's steps carry the loss's own curvature and lengthen where the model falls short (the paper's minimiser
+    # is the reference for where that objective's minimum is).
+    lm = solve(spec, truth.observations, method="lm", robust=robust, prior_rounds=0)
+    lbfgsb = solve(spec, truth.observations, method="lbfgsb", robust=robust, prior_rounds=0)
     assert lm.converged and lbfgsb.converged
-    assert 0.0005 < lm.rms < 0.002  # the noise, less what the fit absorbs
     assert abs(lbfgsb.cost - lm.cost) <= 1e-5 * lm.cost
-    np.testing.assert_allclose(lbfgsb.residuals, lm.residuals, atol=2e-5)
-    np.testing.assert_allclose(lbfgsb.kinematics.bone_translations, lm.kinematics.bone_translations, atol=2e-4)
+    if robust is None:  # (the Cauchy objective has minima of one cost that set aside different markers)
+        assert 0.0005 < lm.rms < 0.002  # the noise, less what the fit absorbs
+        np.testing.assert_allclose(lbfgsb.residuals, lm.residuals, atol=2e-5)
+        np.testing.assert_allclose(lbfgsb.kinematics.bone_translations, lm.kinematics.bone_translations, atol=2e-4)
     assert lm.iterations < lbfgsb.iterations
 
 
@@ -586,3 +590,45 @@ def test_a_weight_the_scans_leave_open_follows_its_neighbours(spec):
     # Measured: 0.53 against its neighbours' 0.30 without smoothing; 0.32 for all five with it.
     assert abs(rest[1.0][0] - np.median(rest[1.0][1:])) < 0.05, rest
     assert abs(rest[0.0][0] - np.median(rest[0.0][1:])) > 0.15, rest
+
+
+@pytest.mark.parametrize("loss", ["soft_l1", "huber", "cauchy", "arctan"])
+def test_robust_losses_derivatives_match_finite_differences(loss):
+    from pipeline.core.posesolve import _loss
+
+    z = np.array([0.01, 0.3, 0.7, 1.5, 4.0, 12.0])  # both sides of huber's kink at 1, away from it
+    h = 1e-6
+    _, d1, d2 = _loss(loss, z)
+    up, down = _loss(loss, z + h), _loss(loss, z - h)
+    np.testing.assert_allclose(d1, (up[0] - down[0]) / (2 * h), rtol=1e-7)
+    np.testing.assert_allclose(d2, (up[1] - down[1]) / (2 * h), rtol=1e-6, atol=1e-9)
+
+
+def test_loss_metric_carries_the_robust_losses_own_curvature():
+    from pipeline.core import posesolve as ps
+
+    rng = np.random.default_rng(3)
+    scale = 0.004
+    r = rng.normal(0.0, scale, (2, 5, 3))  # squared distances over the scale squared from ~0 to ~10
+    z = np.sum(r * r, axis=-1) / scale ** 2
+    _, d1, d2 = ps._loss("cauchy", z)
+    terms = ps._Terms(0.0, r, d1, 2.0 * z * d2 / d1, None, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 3)), None,
+                      np.zeros((0, 0)))
+    metric, scaled = ps._loss_metric(terms, exact_loss=True)
+    # The gradient of each marker's cost 0.5 f^2 rho(|r|^2 / f^2) with respect to r is rho' r, exactly.
+    np.testing.assert_allclose(np.einsum("smji,smj->smi", metric, scaled), d1[..., None] * r, rtol=1e-12)
+    # Its Hessian rho' I + 2 rho'' r r^T / f^2, wherever the curvature along r stays above the floor.
+    outer = r[..., :, None] * r[..., None, :]
+    hessian = d1[..., None, None] * np.eye(3) + 2.0 * d2[..., None, None] * outer / scale ** 2
+    kept = 1.0 + 2.0 * z * d2 / d1 >= ps.CURVATURE_FLOOR
+    assert kept.any() and (~kept).any()
+    product = np.swapaxes(metric, -1, -2) @ metric
+    np.testing.assert_allclose(product[kept], hessian[kept], atol=1e-12)
+    # Past the floor, the curvature along r is the floor's, and across r it is still rho'.
+    unit = r / np.linalg.norm(r, axis=-1, keepdims=True)
+    along = np.einsum("smi,smij,smj->sm", unit, product, unit)
+    np.testing.assert_allclose(along[~kept], ps.CURVATURE_FLOOR * d1[~kept], rtol=1e-12)
+    # Least squares, or the loss's weights held (IRLS): sqrt(rho') on every row.
+    held, held_scaled = ps._loss_metric(terms, exact_loss=False)
+    np.testing.assert_allclose(held[..., 0, 0] ** 2, d1, rtol=1e-12)
+    np.testing.assert_allclose(held_scaled, np.sqrt(d1)[..., None] * r, rtol=1e-12)

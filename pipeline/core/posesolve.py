@@ -83,6 +83,14 @@ RADIAN_RANGE = np.pi
 BLEND_PRIOR = 0.01
 """Metres of residual per unit of a marker's blend weight (:func:`solve` with ``blended``): a weak pull toward the
 rigid marker, so a weight the scans do not decide (a joint that never turns) stays at zero."""
+CURVATURE_FLOOR = 0.1
+"""The least curvature a robust loss keeps along a residual in the LM steps (:func:`_loss_metric`), relative to
+``rho'``: past the Cauchy loss's inflection (a marker more than one scale off) its curvature there is negative."""
+LONG_STEP_GAIN = 1.5
+"""An accepted LM step whose actual decrease is this many times the predicted one is tried longer
+(:func:`_longer_step`)."""
+LONG_STEP_LIMIT = 100.0
+"""The longest multiple of an LM step :func:`_longer_step` tries."""
 WEIGHT_FTOL = 1e-6
 """The weight step's stopping tolerance (:func:`solve` with ``blended``): relative decrease per iteration. Weights
 meeting their bounds converge linearly; on the paper session's true markers 1e-8 took 200 iterations (45 s) for
@@ -290,20 +298,22 @@ class _Problem:
     blend_smooth: Array = field(default_factory=lambda: np.zeros(0))
 
 
-def _loss(name: str | None, z: Array) -> tuple[Array, Array]:
-    """``rho(z)`` and ``rho'(z)`` of scipy's robust losses (``z`` the squared distance over the scale squared)."""
+def _loss(name: str | None, z: Array) -> tuple[Array, Array, Array]:
+    """``rho(z)``, ``rho'(z)`` and ``rho''(z)`` of scipy's robust losses (``z`` the squared distance over the scale
+    squared)."""
     if name is None:
-        return z, np.ones_like(z)
+        return z, np.ones_like(z), np.zeros_like(z)
     if name == "soft_l1":
         s = np.sqrt(1.0 + z)
-        return 2.0 * (s - 1.0), 1.0 / s
+        return 2.0 * (s - 1.0), 1.0 / s, -0.5 / (s * s * s)
     if name == "huber":
         big = z > 1.0
         root = np.sqrt(np.where(big, z, 1.0))
-        return np.where(big, 2.0 * root - 1.0, z), np.where(big, 1.0 / root, 1.0)
+        return (np.where(big, 2.0 * root - 1.0, z), np.where(big, 1.0 / root, 1.0),
+                np.where(big, -0.5 / (root * root * root), 0.0))
     if name == "cauchy":
-        return np.log1p(z), 1.0 / (1.0 + z)
-    return np.arctan(z), 1.0 / (1.0 + z * z)  # arctan
+        return np.log1p(z), 1.0 / (1.0 + z), -1.0 / (1.0 + z) ** 2
+    return np.arctan(z), 1.0 / (1.0 + z * z), -2.0 * z / (1.0 + z * z) ** 2  # arctan
 
 
 @dataclass(frozen=True)
@@ -313,6 +323,7 @@ class _Terms:
     cost: float
     residual: Array  # (S, M, 3) model minus observed, 0 for inactive terms
     weight: Array  # (S, M) rho'(z), 0 for inactive terms
+    bend: Array  # (S, M) 2 z rho''(z) / rho'(z): the loss's own curvature along each residual (0: least squares)
     jacobian: kin.MarkerJacobian | None
     side: Array  # (G,) residuals besides the markers: the gauge, then the bone prior
     side_jacobian: Array  # (G, K)
@@ -330,8 +341,10 @@ def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
         positions = kin.marker_positions(problem.model, params, problem.marker_joint)
     residual = np.where(problem.active[..., None], positions - problem.observed, 0.0)
     f2 = problem.robust_scale ** 2 if problem.robust else 1.0
-    rho, weight = _loss(problem.robust, np.sum(residual * residual, axis=-1) / f2)
-    weight = np.where(problem.active, weight, 0.0)
+    z = np.sum(residual * residual, axis=-1) / f2
+    rho, weight_all, curve = _loss(problem.robust, z)
+    weight = np.where(problem.active, weight_all, 0.0)
+    bend = np.where(problem.active, 2.0 * z * curve / weight_all, 0.0)  # rho' > 0 for every loss
     if problem.solve_globals:
         gauge, gauge_jac = kin.gauge_residuals(problem.model, params.glob)
         side = np.concatenate([gauge, problem.prior_rows @ (params.glob - problem.prior_centre)])
@@ -347,7 +360,7 @@ def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
         a, b = problem.blend_pairs.T  # one joint's markers: the same columns are solved for both, the others 0
         smooth = problem.blend_smooth[:, None] * (params.blend[a] - params.blend[b])
         cost += 0.5 * float(np.sum(smooth * smooth))
-    return _Terms(cost, residual, weight, jac, side, side_jac, mirror, params.blend, smooth)
+    return _Terms(cost, residual, weight, bend, jac, side, side_jac, mirror, params.blend, smooth)
 
 
 def _marker_width(problem: _Problem) -> int:
@@ -430,14 +443,41 @@ class _Normal:
     groups: tuple[tuple[NDArray[np.int64], NDArray[np.int64]], ...]
 
 
-def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
+def _loss_metric(terms: _Terms, exact_loss: bool) -> tuple[Array, Array]:
+    """``(A (S, M, 3, 3) or (S, M, 1, 1), r' (S, M, 3))``: each marker's Jacobian rows become ``A J`` and its residual
+    ``r'``, so that ``J^T A^T r'`` is the cost's gradient and ``J^T A^T A J`` the Gauss-Newton curvature.
+
+    Least squares and ``exact_loss`` False: ``A = sqrt(rho')``, ``r' = sqrt(rho') r`` (iteratively reweighted least
+    squares: the loss's weights held for the step). ``exact_loss``: Triggs' correction, the loss's own curvature
+    along the residual too, ``A^T A = rho' I + 2 rho'' r r^T / f^2``; that direction's eigenvalue ``rho' (1 + bend)``
+    is held at :data:`CURVATURE_FLOOR` of ``rho'`` or more (it is negative past a redescending loss's inflection),
+    so ``A = sqrt(rho') (I + (beta - 1) u u^T)`` with ``u`` the residual's direction and ``r' = sqrt(rho') r / beta``.
+    """
+    root = np.sqrt(terms.weight)
+    if not exact_loss or not np.any(terms.bend):
+        return root[..., None, None], terms.residual * root[..., None]
+    beta = np.sqrt(np.maximum(1.0 + terms.bend, CURVATURE_FLOOR))
+    length = np.linalg.norm(terms.residual, axis=-1, keepdims=True)
+    unit = terms.residual / np.where(length > 0.0, length, 1.0)
+    along = unit[..., :, None] * unit[..., None, :]  # (S, M, 3, 3) the projection onto each residual's direction
+    metric = root[..., None, None] * (np.eye(3) + (beta - 1.0)[..., None, None] * along)
+    return metric, terms.residual * (root / beta)[..., None]
+
+
+def _normal_equations(problem: _Problem, terms: _Terms, exact_loss: bool = False) -> _Normal:
+    """The normal equations at ``terms`` (``exact_loss``: with the robust loss's curvature, :func:`_loss_metric`)."""
     jac = terms.jacobian
     assert jac is not None
     s_count, m_count = terms.weight.shape
-    root = np.sqrt(terms.weight)[..., None, None]
-    jq = jac.d_pose * problem.pose_scale * root  # (S, M, 3, P)
-    jq = np.where(problem.pose_free[:, None, None, :], jq, 0.0)
-    rw = terms.residual * np.sqrt(terms.weight)[..., None]
+    metric, rw = _loss_metric(terms, exact_loss)
+
+    def lift(rows: Array, markers: NDArray[np.int64] | slice = slice(None)) -> Array:
+        # Jacobian rows (S, M', 3, N) of the markers ``markers`` into the loss's metric.
+        m = metric[:, markers]
+        return m @ rows if m.shape[-1] == 3 else rows * m
+
+    jq = lift(jac.d_pose * problem.pose_scale)
+    jq = np.where(problem.pose_free[:, None, None, :], jq, 0.0)  # (S, M, 3, P)
     p = problem.model.pose_size
     jq2 = jq.reshape(s_count, 3 * m_count, p)
     r2 = rw.reshape(s_count, 3 * m_count)
@@ -450,7 +490,7 @@ def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
     k_count = problem.model.global_size if problem.solve_globals else 0
     free_m = np.flatnonzero(problem.marker_free)
     if k_count:
-        jk = jac.d_global * problem.global_scale * root
+        jk = lift(jac.d_global * problem.global_scale)
         jk2 = jk.reshape(s_count, 3 * m_count, k_count)
         blocks_w.append(np.swapaxes(jq2, 1, 2) @ jk2)
         gj = terms.side_jacobian * problem.global_scale
@@ -458,10 +498,10 @@ def _normal_equations(problem: _Problem, terms: _Terms) -> _Normal:
         grads.append(jk_flat.T @ r2.ravel() + gj.T @ terms.side)
     width = _marker_width(problem)
     if free_m.size:
-        jm = (jac.d_local * problem.local_scale * root)[:, free_m]  # (S, F, 3, 3)
+        jm = lift(jac.d_local[:, free_m] * problem.local_scale, free_m)  # (S, F, 3, 3)
         if width > 3:  # the blend weights' columns (zero where a weight is held)
             jb = jac.d_blend[:, free_m] * np.where(problem.blend_free[free_m], problem.local_scale, 0.0)[:, None]
-            jm = np.concatenate([jm, jb * root[:, free_m]], axis=3)  # (S, F, 3, 3 + B)
+            jm = np.concatenate([jm, lift(jb, free_m)], axis=3)  # (S, F, 3, 3 + B)
         blocks_w.append(np.einsum("smip,smij->spmj", jq[:, free_m], jm, optimize=True)
                         .reshape(s_count, p, width * free_m.size))
         g_m = np.einsum("smij,smi->mj", jm, rw[:, free_m])
@@ -657,6 +697,28 @@ def _at_bounds_held(problem: _Problem, terms: _Terms) -> _Problem:
     return replace(problem, blend_free=problem.blend_free & ~pushed)
 
 
+def _longer_step(problem: _Problem, step_problem: _Problem, params: Params, step: tuple[Array, Array, Array],
+                 cost: float, g_dot: float, trial: Params, trial_cost: float) -> tuple[Params, float]:
+    """The accepted ``trial`` (``params`` plus ``step``), or a multiple of the step up to :data:`LONG_STEP_LIMIT` where
+    the cost along it is lower there (``g_dot``: the gradient along the step, ``cost``: at ``params``).
+
+    A gain near 2 says the Gauss-Newton model overstates the curvature along the step by far, so the step fell short
+    of the minimum along its line: in a flat valley of skin markers the residuals' own second derivatives, which the
+    model leaves out, are negative. The cost along the line, fitted by the parabola through ``cost``, ``g_dot`` and
+    ``trial_cost``, says how far to go; that point is taken where it is lower still.
+    """
+    curve = 2.0 * (trial_cost - cost - g_dot)
+    if not curve > 0.0:
+        return trial, trial_cost
+    scale = min(-g_dot / curve, LONG_STEP_LIMIT)
+    if scale <= 1.0:
+        return trial, trial_cost
+    d_pose, d_glob, d_local = step
+    far = _moved(step_problem, params, scale * d_pose, scale * d_glob, scale * d_local)
+    far_cost = _terms(problem, far, jacobian=False).cost
+    return (far, far_cost) if far_cost < trial_cost else (trial, trial_cost)
+
+
 def _levenberg_marquardt(problem: _Problem, params: Params, max_iterations: int, deadline: float,
                          ftol: float = 1e-10, xtol: float = 1e-12) -> tuple[Params, int, bool]:
     """Minimise the problem's cost from ``params``; returns (params, iterations, converged).
@@ -670,7 +732,7 @@ def _levenberg_marquardt(problem: _Problem, params: Params, max_iterations: int,
     lam, nu = 1e-3, 2.0
     for iteration in range(1, max_iterations + 1):
         step_problem = _at_bounds_held(problem, terms)
-        normal = _normal_equations(step_problem, terms)
+        normal = _normal_equations(step_problem, terms, exact_loss=True)
         while True:
             step = _damped_step(normal, lam)
             if step is None:
@@ -686,6 +748,10 @@ def _levenberg_marquardt(problem: _Problem, params: Params, max_iterations: int,
             if gain > 0.0:
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
                 nu = 2.0
+                if gain > LONG_STEP_GAIN:
+                    g_dot = float(np.sum(normal.g_pose * d_pose) + normal.g_shared @ d_shared)
+                    trial, trial_cost = _longer_step(problem, step_problem, params, (d_pose, d_glob, d_local),
+                                                     terms.cost, g_dot, trial, trial_cost)
                 break
             lam, nu = lam * nu, nu * 2.0
             if lam > 1e20:  # no descent left at rounding level
@@ -1099,15 +1165,12 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         params = replace(params, local=local)
     problem = replace(problem, active=seen, marker_free=np.ones(m_count, dtype=bool), global_scale=global_scale)
     params, it2, ok2 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
-    # Gauss-Newton on a robust loss (its weights held per step) converges linearly: its tail is cut at a relative
-    # decrease of 1e-8 (on the paper session the bones stay within 0.03 mm of 1e-10's, in 60 % of the time).
-    tail_ftol = 1e-10 if robust is None else 1e-8
     if robust is not None:
         if robust_scale is None:
             distance = np.linalg.norm(_terms(problem, params, jacobian=False).residual[seen], axis=-1)
             robust_scale = max(float(np.sqrt(np.mean(distance ** 2))), 1e-6)
         problem = replace(problem, robust=robust, robust_scale=robust_scale)
-        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=tail_ftol)
+        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
         it2, ok2 = it2 + it3, ok2 and ok3
     # Loosen the prior only along the combinations of bone translations the markers decide (re-judged each
     # round: as the loosened bones settle the misfit drops and more may qualify); along the others it stays
@@ -1123,7 +1186,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         target = np.where(decided, basis.T @ before, basis.T @ glob)
         centre = np.where(is_translation, basis @ target, glob)
         problem = replace(problem, prior_centre=centre, prior_rows=weight[:, None] * basis.T)
-        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=tail_ftol)
+        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
         it2, ok2 = it2 + it3, ok2 and ok3
         moved = np.max(np.abs(np.where(is_translation, params.glob - before, 0.0)), initial=0.0)
         if moved < prior_tolerance and int(decided.sum()) == decided_before:
