@@ -46,7 +46,9 @@ equations exploit the block structure (each scan's rows touch only its own pose:
 blocks are eliminated with a Schur complement, leaving a dense system in ``k`` and ``m`` only);
 ``"lbfgsb"``, the paper's L-BFGS-B with the analytic gradient; ``"lbfgsb-fd"``, L-BFGS-B with
 finite-difference gradients (a baseline for benchmarks only). Rotation vectors are re-centred on
-their charts after every LM step and between the two solves.
+their charts after every LM step and between the two solves. Under a robust loss LM's curvature carries the loss's
+own second derivative along each marker's residual (Triggs' correction, :func:`_loss_metric`), and a step that
+falls far short of the minimum along its line is lengthened (:func:`_longer_step`).
 
 Single-axis joints may slide along their own axes without moving any marker (a gauge of eq. 3):
 one extra residual per such joint (:func:`pipeline.core.kinematics.gauge_residuals`) picks the
@@ -699,13 +701,14 @@ def _at_bounds_held(problem: _Problem, terms: _Terms) -> _Problem:
 
 def _longer_step(problem: _Problem, step_problem: _Problem, params: Params, step: tuple[Array, Array, Array],
                  cost: float, g_dot: float, trial: Params, trial_cost: float) -> tuple[Params, float]:
-    """The accepted ``trial`` (``params`` plus ``step``), or a multiple of the step up to :data:`LONG_STEP_LIMIT` where
-    the cost along it is lower there (``g_dot``: the gradient along the step, ``cost``: at ``params``).
+    """``(params, cost)``: the accepted ``trial`` (``params`` plus ``step``) and its cost, or a longer multiple of the
+    step (at most :data:`LONG_STEP_LIMIT`) where the cost is lower still (``g_dot``: the gradient along the step;
+    ``cost``: the cost at ``params``).
 
     A gain near 2 says the Gauss-Newton model overstates the curvature along the step by far, so the step fell short
     of the minimum along its line: in a flat valley of skin markers the residuals' own second derivatives, which the
     model leaves out, are negative. The cost along the line, fitted by the parabola through ``cost``, ``g_dot`` and
-    ``trial_cost``, says how far to go; that point is taken where it is lower still.
+    ``trial_cost``, says how far to go.
     """
     curve = 2.0 * (trial_cost - cost - g_dot)
     if not curve > 0.0:
