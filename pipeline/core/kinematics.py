@@ -388,7 +388,8 @@ def marker_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray
     offset = np.einsum("smij,mj->smi", rot_m, params.local)  # the marker from its joint's origin, world axes
     turn_p, move_p, turn_g, move_g = _frame_rates(model, params, rot, origin, axes, d_axes, with_global)
     d_pose = _carried(turn_p[:, marker_joint], move_p[:, marker_joint], offset)
-    d_global = _carried(turn_g[:, marker_joint], move_g[:, marker_joint], offset)
+    d_global = (_carried(turn_g[:, marker_joint], move_g[:, marker_joint], offset) if with_global
+                else np.zeros((*d_pose.shape[:3], model.global_size)))
     return MarkerJacobian(origin[:, marker_joint] + offset, d_pose, d_global, rot_m)
 
 

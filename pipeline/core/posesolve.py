@@ -589,11 +589,11 @@ def _add_smooth_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64
             v[mine[both], other[both]] -= root ** 2
 
 
-def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float] | None:
+def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float, float] | None:
     """Solve ``(H + lam D) d = -g`` by eliminating the per-scan blocks; ``D`` is Marquardt's diag(H).
 
-    Returns the per-scan step ``(S, P)``, the shared step ``(G,)`` and the predicted decrease
-    of the cost; None when the system is numerically singular (the caller raises ``lam``).
+    Returns the per-scan step ``(S, P)``, the shared step ``(G,)``, the predicted decrease of the cost and the
+    gradient along the step ``g . d``; None when the system is numerically singular (the caller raises ``lam``).
     """
     p = normal.u.shape[1]
     diag_u = np.maximum(normal.u[:, np.arange(p), np.arange(p)], 1e-12)
@@ -625,7 +625,7 @@ def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float] | No
     d_pose = -a_g - (u_inv @ (normal.w @ d_shared)[..., None])[..., 0]
     g_dot = float(np.sum(normal.g_pose * d_pose) + normal.g_shared @ d_shared)
     damping = float(np.sum(diag_u * d_pose * d_pose) + diag_v @ (d_shared * d_shared))
-    return d_pose, d_shared, 0.5 * (lam * damping - g_dot)
+    return d_pose, d_shared, 0.5 * (lam * damping - g_dot), g_dot
 
 
 def _marker_curvature(problem: _Problem, params: Params) -> tuple[Array, float]:
@@ -741,7 +741,7 @@ def _levenberg_marquardt(problem: _Problem, params: Params, max_iterations: int,
             if step is None:
                 lam, nu = lam * nu, nu * 2.0
                 continue
-            d_pose, d_shared, predicted = step
+            d_pose, d_shared, predicted, g_dot = step
             if predicted <= 1e-300 or terms.cost <= 1e-30:
                 return params, iteration, True
             d_glob, d_local = _split_shared(step_problem, d_shared)
@@ -752,7 +752,6 @@ def _levenberg_marquardt(problem: _Problem, params: Params, max_iterations: int,
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
                 nu = 2.0
                 if gain > LONG_STEP_GAIN:
-                    g_dot = float(np.sum(normal.g_pose * d_pose) + normal.g_shared @ d_shared)
                     trial, trial_cost = _longer_step(problem, step_problem, params, (d_pose, d_glob, d_local),
                                                      terms.cost, g_dot, trial, trial_cost)
                 break
