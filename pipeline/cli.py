@@ -175,11 +175,21 @@ def cmd_displace(args: argparse.Namespace) -> int:
     return 0
 
 
+def _held_summary(held: list[str]) -> str:
+    """``["scan:joint", ...]`` as "joint in N scans, ..." in the order the joints first appear."""
+    counts: dict[str, int] = {}
+    for pair in held:
+        joint = pair.rsplit(":", 1)[1]
+        counts[joint] = counts.get(joint, 0) + 1
+    return ", ".join(f"{joint} in {n} scan{'s' if n > 1 else ''}" for joint, n in counts.items())
+
+
 def cmd_solve(args: argparse.Namespace) -> int:
     from pipeline.stages import solve
     from pipeline.usd.skeleton import read_skeleton
 
-    config = solve.SolveConfig(method=args.method, robust=solve.loss_of(args.robust), markers=args.markers)
+    config = solve.SolveConfig(method=args.method, robust=solve.loss_of(args.robust), markers=args.markers,
+                               hold_mm=args.hold or None)
     layout, _ = _run_one_stage(args, "solve", config)
     rig = read_skeleton(layout.skeleton_layer)["report"]
     table = Table(title=f"solve ({rig.get('method')}, robust {rig.get('robust')}, {rig.get('markers', 'rigid')} "
@@ -192,6 +202,9 @@ def cmd_solve(args: argparse.Namespace) -> int:
     console.print(f"overall RMS {rig.get('rms_mm', float('nan')):.2f} mm, {rig.get('iterations')} iterations, "
                   f"{rig.get('seconds', 0):.1f} s; outliers: {', '.join(rig.get('outliers', [])) or 'none'}; "
                   f"unused markers: {', '.join(rig.get('unused_markers', [])) or 'none'}")
+    if rig.get("held"):
+        console.print(f"held at the reference pose (the markers did not need them, {rig.get('hold_mm', 0):g} mm): "
+                      f"{_held_summary(rig['held'])}")
     blend = rig.get("blend_by_joint", {})
     if blend:
         console.print("skin blend weights on the next joints, median (largest): " + ", ".join(
@@ -398,6 +411,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="blended (default): once the skeleton is solved with rigid markers, each marker's skin "
                         "weights on its joint's parent and children too (dual-quaternion blending), for IK that "
                         "follows the skin; rigid: the paper's markers")
+    p.add_argument("--hold", type=float, default=3.0, metavar="MM",
+                   help="hold each scan's rotations that its markers do not need at the reference pose: those whose "
+                        "hold adds less than MM RMS at the markers they carry (default 3; 0: every rotation free)")
     p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")
 
     p = add("evaluate", cmd_evaluate, "Measure an asset against a virtual session's ground truth.")

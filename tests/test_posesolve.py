@@ -56,9 +56,11 @@ def _gauge_fixed(model: kin.KinematicModel, glob: np.ndarray) -> np.ndarray:
 
 def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder",) * 4 + ("torso",) * 3,
            noise: float = 0.0, scale: float = 1.0, still: tuple[str, ...] = (), paired: bool = False,
-           blend: dict[str, tuple[float, ...]] | None = None) -> Truth:
+           blend: dict[str, tuple[float, ...]] | None = None, still_in: dict[str, tuple[int, ...]] | None = None
+           ) -> Truth:
     """``scale``: the true bone translations are the template's times this (plus 1 cm noise); ``still``: joints
-    that turn in no scan; ``paired``: the midline joints' markers painted in mirror pairs (the first two of a
+    that turn in no scan; ``still_in``: joint -> the scans (indices, the reference is 0) where it stays at the
+    reference pose; ``paired``: the midline joints' markers painted in mirror pairs (the first two of a
     joint, the next two, ...), declared in the observations; ``blend``: joint -> the skin blend weights of its
     markers on the joint's parent and children (:func:`pipeline.core.kinematics.skin_influences` order; None: rigid
     markers)."""
@@ -83,6 +85,8 @@ def _truth(seed: int = 0, datasets: tuple[str, ...] = ("arm",) * 4 + ("shoulder"
         locked = spec.locked(dataset)
         for j, name in enumerate(model.names):
             if s == 0 or name in locked or name in still or model.kinds[j] not in ("quaternion", "axis"):
+                continue
+            if s in (still_in or {}).get(name, ()):
                 continue
             if model.kinds[j] == "quaternion":
                 rotations[s, j] = quat_from_axis_angle(rng.normal(size=3), rng.uniform(-0.6, 0.6))
@@ -332,6 +336,25 @@ def test_blended_solve_keeps_the_rigid_skeleton_and_fits_the_skin(spec):
     assert exact.local_markers.blend.max() < 1e-5 and exact.rms < 1e-6
 
 
+def test_rotations_the_markers_do_not_need_are_held(spec):
+    """Exact markers of a clavicle that stays at the reference pose in two shoulder scans and a wrist in one arm
+    scan: with a tolerance far below any turn's effect, exactly those rotations are held (at the reference,
+    identity), and everything is still recovered."""
+    still = {"l_clavicle": (5, 6), "l_wrist": (2,)}
+    truth = _truth(seed=3, still_in=still)
+    result = solve(spec, truth.observations, bone_prior=0.0, hold_tolerance=1e-4)
+    scans = truth.observations.scans
+    assert sorted(result.held) == sorted((scans[s], joint) for joint, where in still.items() for s in where)
+    for scan, joint in result.held:
+        s, j = scans.index(scan), result.joints.index(joint)
+        assert np.array_equal(result.poses.rotations[s, j], [1.0, 0.0, 0.0, 0.0]) and result.poses.angles[s, j] == 0
+    assert result.converged and result.rms < 1e-9
+    np.testing.assert_allclose(result.kinematics.bone_translations, truth.kinematics.bone_translations, atol=1e-6)
+    assert _same_rotations(result.poses.rotations, truth.poses.rotations) < 1e-6
+    with pytest.raises(InputError, match="hold_tolerance"):
+        solve(spec, truth.observations, hold_tolerance=0.0)
+
+
 def test_mirror_pairs_off_the_midline_are_input_errors(spec, exact):
     obs = exact.observations
     shoulder = [m for m, j in enumerate(obs.joints) if j == "l_shoulder"]
@@ -571,6 +594,34 @@ def test_virtual_session_skin_markers(spec, session, capsys):
     # skin the spine carries as much as the clavicle, two girdle scans): 20-25 mm off along the bone.
     assert abs(errors["upper arm"]) < 0.005 and abs(errors["forearm"]) < 0.005 and abs(errors["clavicle"]) < 0.035
     assert elbow_error < 0.008
+
+
+# The virtual subject's pose parameters (truth.json) that turn each joint of the solve's skeleton.
+TRUE_TURNS = {"l_clavicle": ("l_clavicle_elevation", "l_clavicle_protraction"),
+              "l_shoulder": ("l_shoulder_abduction", "l_shoulder_flexion", "l_shoulder_rotation"),
+              "l_elbow": ("l_elbow_bend",), "l_forearm": ("l_elbow_twist",), "l_wrist": ("l_wrist_flexion",)}
+
+
+def test_virtual_session_holds_what_the_subject_held_still(spec, session):
+    """The skin markers of the virtual session, solved as the stage does (Cauchy loss, rotations the markers do not
+    need held at 3 mm): every held rotation is one the virtual subject held still, the clavicle is held in every
+    scan where it stayed still, and the shoulder width is closer to the truth than with every rotation free."""
+    obs, centres = _session_observations(session, np.random.default_rng(0))
+    poses = {s: p["pose"] for s, p in json.loads((session / "truth" / "truth.json").read_text())["scans"].items()}
+    checked = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
+    width = {}
+    for hold in (None, 0.003):
+        result = solve(checked, obs, robust="cauchy", underdetermined="allow", hold_tolerance=hold)
+        frame = result.frames[0]
+        solved = np.linalg.norm(frame[result.joints.index("l_shoulder"), :3, 3]
+                                - frame[result.joints.index("r_shoulder"), :3, 3])
+        width[hold] = solved - np.linalg.norm(centres["reference"]["upperarm01.L"] - centres["reference"]["upperarm01.R"])
+    turned = [(s, j) for s, j in result.held if any(poses[s][k] != 0.0 for k in TRUE_TURNS[j])]
+    assert not turned
+    still_clavicle = [s for s, d in zip(obs.scans, obs.datasets, strict=True) if d in ("arm", "shoulder")
+                      and not any(poses[s][k] for k in TRUE_TURNS["l_clavicle"])]
+    assert sorted(s for s, j in result.held if j == "l_clavicle") == sorted(still_clavicle)
+    assert abs(width[0.003]) < abs(width[None]), width
 
 
 def test_a_weight_the_scans_leave_open_follows_its_neighbours(spec):

@@ -106,6 +106,9 @@ BLEND_RADIUS = 0.05
 """Metres: the distance over which neighbouring markers' blend weights are held alike (:data:`BLEND_SMOOTHING`)."""
 MIRROR_WEIGHT = 10.0
 """The weight of each mirror pair's residual (:func:`solve`), as many marker observations' worth."""
+HOLD_ITERATIONS = 20
+"""LM iterations for each trial hold of a rotation (:func:`_held_still`); a rotation the markers do not need is held
+from a fit that was near it already, and settles in 5-12."""
 PRIOR_FLOOR = 0.01
 """The bone prior's weight never drops below this share of ``bone_prior`` in the re-centred rounds
 (:func:`solve`)."""
@@ -222,7 +225,8 @@ class SolveResult:
     its model position, NaN where not seen; ``residual_scan (S,)`` and ``residual_marker (M,)``:
     their RMS over the seen markers; ``rms``: over everything. ``outliers``: marker/scan pairs
     beyond the threshold, largest first; ``underdetermined``: (scan, joint) pairs with too few
-    markers seen (locked at zero with ``underdetermined="lock"``, solved with ``"allow"``).
+    markers seen (locked at zero with ``underdetermined="lock"``, solved with ``"allow"``); ``held``: (scan, joint)
+    pairs whose rotation the markers did not need, held at the reference pose (``solve(hold_tolerance=)``).
     ``robust_scale``: the robust loss's scale (metres) as used, None for least squares. ``iterations``: every
     solve together;
     ``seconds``: wall time; ``cost``: the objective's final value (half eq. 3's sum, robust loss
@@ -251,6 +255,7 @@ class SolveResult:
     seconds: float
     cost: float
     converged: bool
+    held: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -769,6 +774,49 @@ def _levenberg_marquardt(problem: _Problem, params: Params, max_iterations: int,
     return params, max_iterations, False
 
 
+def _held_still(problem: _Problem, params: Params, tolerance: float) -> tuple[_Problem, Params, NDArray[np.bool_]]:
+    """The problem with each scan's rotations that its markers do not need held at the reference pose (zero).
+
+    With the kinematics and local markers held, every scan's pose is refitted in least squares; then the joints are
+    tried parents first, in all scans at once (the scans are independent): a joint's rotation in a scan is held
+    where holding it, the rest of the scan's pose refitted, adds less than ``tolerance`` metres RMS over the seen
+    markers it carries (on it or below it), on top of the holds already made. Returns the problem with the held
+    DOFs locked, the refitted parameters, and the holds ``(S, J)`` bool.
+    """
+    model = problem.model
+    ik = replace(problem, solve_globals=False, marker_free=np.zeros_like(problem.marker_free), robust=None)
+    params, _, _ = _levenberg_marquardt(ik, params, 200, np.inf)
+
+    def scan_squares(p: Params) -> Array:
+        return np.sum(_terms(ik, p, jacobian=False).residual ** 2, axis=(1, 2))
+
+    current = scan_squares(params)
+    holds = np.zeros((len(current), model.joint_count), dtype=bool)
+    for j in np.flatnonzero(model.rot_size[1:] > 0) + 1:  # the base's rotation places the scan: never held
+        o, size = model.rot_offset[j], model.rot_size[j]
+        free = ik.pose_free[:, o]
+        if not free.any():
+            continue
+        pose_free = ik.pose_free.copy()
+        pose_free[:, o:o + size] = False
+        pose, chart = params.pose.copy(), params.chart.copy()
+        pose[:, o:o + size] = 0.0
+        chart[:, j] = np.eye(3)
+        # A trial cut short only overstates what the hold adds: a scan whose fit is still moving after
+        # HOLD_ITERATIONS needed the rotation (measured: a 130-degree elbow held took 153 iterations to settle).
+        trial, _, _ = _levenberg_marquardt(replace(ik, pose_free=pose_free), replace(params, pose=pose, chart=chart),
+                                           HOLD_ITERATIONS, np.inf)
+        trial_squares = scan_squares(trial)
+        carried = np.maximum(ik.active[:, model.below[j, problem.marker_joint]].sum(axis=1), 1)
+        hold = free & (np.maximum(trial_squares - current, 0.0) <= tolerance ** 2 * carried)
+        holds[hold, j] = True
+        params = replace(params, pose=np.where(hold[:, None], trial.pose, params.pose),
+                         chart=np.where(hold[:, None, None, None], trial.chart, params.chart))
+        ik = replace(ik, pose_free=np.where(hold[:, None], pose_free, ik.pose_free))
+        current = np.where(hold, trial_squares, current)
+    return replace(problem, pose_free=ik.pose_free), params, holds
+
+
 # ----------------------------------------------------------------------------------------------
 # L-BFGS-B (the paper's minimiser).
 
@@ -1036,7 +1084,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
           underdetermined: str = "error", bone_prior: float = 1.0, prior_rounds: int = 8,
           prior_decay: float = 0.25, prior_tolerance: float = 1e-4, mirror_weight: float = MIRROR_WEIGHT,
           blended: bool = False, blend_smoothing: float = BLEND_SMOOTHING, blend_radius: float = BLEND_RADIUS,
-          max_iterations: int | None = None, max_seconds: float | None = None
+          hold_tolerance: float | None = None, max_iterations: int | None = None, max_seconds: float | None = None
           ) -> SolveResult:
     """Solve eq. 3 for kinematics, poses and local marker positions over all scans (§3.3).
 
@@ -1073,7 +1121,13 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     weight, fading over ``blend_radius`` metres) toward the weights of the same joint's markers nearby, in least
     squares (the robust loss kept lagging skin off the joint centres; with the skeleton held, the weights are what
     should explain it): the skeleton is the rigid model's, the markers follow the skin better for IK (False: eq. 3's
-    rigid markers throughout). ``max_iterations`` per solve (default 200 for LM, 20000 for L-BFGS-B) and
+    rigid markers throughout). ``hold_tolerance`` (metres, None: off): once the skeleton is solved, each scan's
+    rotations that its markers do not need are held at the reference pose (:func:`_held_still`: holding one adds
+    less than this RMS over the markers it carries) and the skeleton solved again, before the blended step; listed
+    in ``SolveResult.held``. A rotation the markers cannot tell from the skin's lag is otherwise where the rigid
+    model puts that lag, and the joint centres follow it (measured: a still clavicle turned 12 degrees about its
+    length, the shoulder 2.6 mm lateral; docs/solve-accuracy.md, session 10). ``max_iterations`` per solve
+    (default 200 for LM, 20000 for L-BFGS-B) and
     ``max_seconds`` (both solves together) bound the work; hitting either leaves ``converged`` false.
 
     InputErrors: no reference scan, a marker never seen, a marker on an unknown joint, a scan
@@ -1091,6 +1145,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         raise InputError("solve", "robust_scale and outlier_threshold must be positive metres")
     if not mirror_weight >= 0:
         raise InputError("solve.mirror_weight", f"must be zero or positive (got {mirror_weight})")
+    if hold_tolerance is not None and not hold_tolerance > 0:
+        raise InputError("solve.hold_tolerance", f"must be positive metres, or None (got {hold_tolerance})")
     observed, seen = _validated(spec, observations)
     obs = observations
     s_count, m_count = seen.shape
@@ -1195,6 +1251,13 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
             break
         decided_before = int(decided.sum())
 
+    # Step 4b (an extension, ``hold_tolerance``): the rotations the markers do not need, held, and the skeleton
+    # solved again without the freedom they gave the rigid markers' lagging skin.
+    holds = np.zeros((s_count, model.joint_count), dtype=bool)
+    if hold_tolerance is not None:
+        problem, params, holds = _held_still(problem, params, hold_tolerance)
+        params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
+        it2, ok2 = it2 + it3, ok2 and ok3
     # Step 5 (an extension, ``blended``): with the skeleton held, each marker's shares of its joint's parent and
     # children, with the poses and local positions. Solved with the bone translations free, the weights trade against
     # the joint centres (measured with a parent weight alone: the shoulder centre 10-13 mm medial, the bones' spread
@@ -1230,7 +1293,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         frames=kin.frames(model.parents, kinematics, poses), residuals=distance, residual_scan=per_scan,
         residual_marker=per_marker, rms=float(np.sqrt(np.nanmean(distance ** 2))), outliers=tuple(outliers),
         underdetermined=tuple(flagged), iterations=it1 + it2, seconds=time.perf_counter() - start, cost=final.cost,
-        converged=ok1 and ok2,
+        converged=ok1 and ok2, held=tuple((obs.scans[s], model.names[j]) for s, j in np.argwhere(holds)),
     )
 
 

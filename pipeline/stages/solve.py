@@ -27,7 +27,7 @@ SKIN_MODEL = "dual-quaternion:parent+children"
 
 @dataclass(frozen=True)
 class SolveConfig:
-    """The solve stage's options (``posable solve --method --robust --markers``)."""
+    """The solve stage's options (``posable solve --method --robust --markers --hold``)."""
 
     method: str = "lm"
     # Cauchy at the least-squares fit's RMS: skin that lags its bone in a scan's extreme pose weighs less, which
@@ -37,12 +37,17 @@ class SolveConfig:
     # (dual-quaternion blending) with the skeleton held (docs/design.md, sessions 7 and 8); "rigid": the paper's
     # markers only.
     markers: str = "blended"
+    # Millimetres (None: off): each scan's rotations that its markers do not need are held at the reference pose,
+    # where holding one adds less than this RMS over the markers it carries (a degree at 15 cm). On the virtual
+    # sessions every rotation the truth holds still adds 0.6-9 mm if held (the rigid markers' skin), every one it
+    # turns 7 mm or more (docs/solve-accuracy.md, session 10).
+    hold_mm: float | None = 3.0
 
     def as_dict(self) -> dict:
         # "skin" names the blended model's form, so a rig of an earlier form (session 7's one linear weight on the
         # parent) is not taken for current.
         skin = {"skin": SKIN_MODEL} if self.markers == "blended" else {}
-        return {"method": self.method, "robust": self.robust, "markers": self.markers, **skin}
+        return {"method": self.method, "robust": self.robust, "markers": self.markers, "hold_mm": self.hold_mm, **skin}
 
 
 def loss_of(name: str | None) -> str | None:
@@ -147,8 +152,11 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
     if config.markers not in MARKER_MODELS:
         raise InputError("solve.markers", f"unknown marker model '{config.markers}' "
                                           f"(known: {', '.join(MARKER_MODELS)})")
+    if config.hold_mm is not None and not config.hold_mm > 0:
+        raise InputError("solve.hold_mm", f"must be positive millimetres, or off (got {config.hold_mm})")
     result = solve(spec, obs, method=config.method, robust=config.robust, underdetermined="allow",
-                   blended=config.markers == "blended")
+                   blended=config.markers == "blended",
+                   hold_tolerance=None if config.hold_mm is None else config.hold_mm / 1000)
 
     names = list(spec.names)  # the solver's joint order: the template's, parents first
     parents = [names.index(j.parent) if j.parent else -1 for j in spec.joints]
@@ -163,6 +171,8 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
                                if np.isfinite(r)},
         "outliers": [f"{o.scan}:{o.label}:{o.distance * 1000:.1f}mm" for o in result.outliers],
         "underdetermined": [f"{s}:{j}" for s, j in result.underdetermined],
+        "hold_mm": float(config.hold_mm or 0.0),
+        "held": [f"{s}:{j}" for s, j in result.held],
         "unused_markers": list(unused),
         "mirror_pairs": len(obs.mirror_pairs),
         "mirror_asymmetry_mm": _asymmetry_mm(result.local_markers.positions, obs.mirror_pairs),
