@@ -338,16 +338,13 @@ def test_blended_solve_keeps_the_rigid_skeleton_and_fits_the_skin(spec):
 
 def test_rotations_the_markers_do_not_need_are_held(spec):
     """Exact markers of a clavicle that stays at the reference pose in two shoulder scans and a wrist in one arm
-    scan: with a tolerance far below any turn's effect, exactly those rotations are held (at the reference,
-    identity), and everything is still recovered."""
+    scan: with a tolerance far below any turn's effect, exactly those rotations are held, and everything is still
+    recovered (the poses refitted with every rotation free)."""
     still = {"l_clavicle": (5, 6), "l_wrist": (2,)}
     truth = _truth(seed=3, still_in=still)
     result = solve(spec, truth.observations, bone_prior=0.0, hold_tolerance=1e-4)
     scans = truth.observations.scans
     assert sorted(result.held) == sorted((scans[s], joint) for joint, where in still.items() for s in where)
-    for scan, joint in result.held:
-        s, j = scans.index(scan), result.joints.index(joint)
-        assert np.array_equal(result.poses.rotations[s, j], [1.0, 0.0, 0.0, 0.0]) and result.poses.angles[s, j] == 0
     assert result.converged and result.rms < 1e-9
     np.testing.assert_allclose(result.kinematics.bone_translations, truth.kinematics.bone_translations, atol=1e-6)
     assert _same_rotations(result.poses.rotations, truth.poses.rotations) < 1e-6
@@ -615,7 +612,8 @@ def test_virtual_session_holds_what_the_subject_held_still(spec, session):
         frame = result.frames[0]
         solved = np.linalg.norm(frame[result.joints.index("l_shoulder"), :3, 3]
                                 - frame[result.joints.index("r_shoulder"), :3, 3])
-        width[hold] = solved - np.linalg.norm(centres["reference"]["upperarm01.L"] - centres["reference"]["upperarm01.R"])
+        true = centres["reference"]["upperarm01.L"] - centres["reference"]["upperarm01.R"]
+        width[hold] = solved - np.linalg.norm(true)
     turned = [(s, j) for s, j in result.held if any(poses[s][k] != 0.0 for k in TRUE_TURNS[j])]
     assert not turned
     still_clavicle = [s for s, d in zip(obs.scans, obs.datasets, strict=True) if d in ("arm", "shoulder")

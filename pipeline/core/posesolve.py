@@ -226,7 +226,8 @@ class SolveResult:
     their RMS over the seen markers; ``rms``: over everything. ``outliers``: marker/scan pairs
     beyond the threshold, largest first; ``underdetermined``: (scan, joint) pairs with too few
     markers seen (locked at zero with ``underdetermined="lock"``, solved with ``"allow"``); ``held``: (scan, joint)
-    pairs whose rotation the markers did not need, held at the reference pose (``solve(hold_tolerance=)``).
+    pairs whose rotation the markers did not need, held at the reference pose while the skeleton was solved
+    (``solve(hold_tolerance=)``).
     ``robust_scale``: the robust loss's scale (metres) as used, None for least squares. ``iterations``: every
     solve together;
     ``seconds``: wall time; ``cost``: the objective's final value (half eq. 3's sum, robust loss
@@ -780,8 +781,8 @@ def _held_still(problem: _Problem, params: Params, tolerance: float) -> tuple[_P
     With the kinematics and local markers held, every scan's pose is refitted in least squares; then the joints are
     tried parents first, in all scans at once (the scans are independent): a joint's rotation in a scan is held
     where holding it, the rest of the scan's pose refitted, adds less than ``tolerance`` metres RMS over the seen
-    markers it carries (on it or below it), on top of the holds already made. Returns the problem with the held
-    DOFs locked, the refitted parameters, and the holds ``(S, J)`` bool.
+    markers it carries (on it or below it; at least one), on top of the holds already made. Returns the problem
+    with the held DOFs locked, the refitted parameters, and the holds ``(S, J)`` bool.
     """
     model = problem.model
     ik = replace(problem, solve_globals=False, marker_free=np.zeros_like(problem.marker_free), robust=None)
@@ -807,8 +808,9 @@ def _held_still(problem: _Problem, params: Params, tolerance: float) -> tuple[_P
         trial, _, _ = _levenberg_marquardt(replace(ik, pose_free=pose_free), replace(params, pose=pose, chart=chart),
                                            HOLD_ITERATIONS, np.inf)
         trial_squares = scan_squares(trial)
-        carried = np.maximum(ik.active[:, model.below[j, problem.marker_joint]].sum(axis=1), 1)
-        hold = free & (np.maximum(trial_squares - current, 0.0) <= tolerance ** 2 * carried)
+        carried = ik.active[:, model.below[j, problem.marker_joint]].sum(axis=1)
+        # No marker it carries seen: no evidence either way, and nothing to hold it by (``underdetermined``).
+        hold = free & (carried > 0) & (np.maximum(trial_squares - current, 0.0) <= tolerance ** 2 * carried)
         holds[hold, j] = True
         params = replace(params, pose=np.where(hold[:, None], trial.pose, params.pose),
                          chart=np.where(hold[:, None, None, None], trial.chart, params.chart))
@@ -1123,10 +1125,11 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     should explain it): the skeleton is the rigid model's, the markers follow the skin better for IK (False: eq. 3's
     rigid markers throughout). ``hold_tolerance`` (metres, None: off): once the skeleton is solved, each scan's
     rotations that its markers do not need are held at the reference pose (:func:`_held_still`: holding one adds
-    less than this RMS over the markers it carries) and the skeleton solved again, before the blended step; listed
-    in ``SolveResult.held``. A rotation the markers cannot tell from the skin's lag is otherwise where the rigid
-    model puts that lag, and the joint centres follow it (measured: a still clavicle turned 12 degrees about its
-    length, the shoulder 2.6 mm lateral; docs/solve-accuracy.md, session 10). ``max_iterations`` per solve
+    less than this RMS over the markers it carries) and the skeleton solved again; then, the skeleton held, the
+    poses are refitted with every rotation free (in the blended step, or on their own). The held pairs are listed in
+    ``SolveResult.held``. A rotation the markers cannot tell from the skin's lag is otherwise where the rigid model
+    puts that lag, and the joint centres follow it (measured: a still clavicle turned 12 degrees about its length,
+    the shoulder 2.6 mm lateral; docs/solve-accuracy.md, session 10). ``max_iterations`` per solve
     (default 200 for LM, 20000 for L-BFGS-B) and
     ``max_seconds`` (both solves together) bound the work; hitting either leaves ``converged`` false.
 
@@ -1252,11 +1255,20 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         decided_before = int(decided.sum())
 
     # Step 4b (an extension, ``hold_tolerance``): the rotations the markers do not need, held, and the skeleton
-    # solved again without the freedom they gave the rigid markers' lagging skin.
+    # solved again without the freedom they gave the rigid markers' lagging skin. The holds are for the skeleton's
+    # sake: with it held, the poses are refitted with every rotation free (in the blended step, or below), where a
+    # small turn can move the markers but no longer the joint centres (measured on the muscular morph: residual
+    # 2.05 mm with the holds kept, 1.98 released; held-out IK 2.25 and 2.14 mm).
     holds = np.zeros((s_count, model.joint_count), dtype=bool)
     if hold_tolerance is not None:
+        free_rotations = problem.pose_free
         problem, params, holds = _held_still(problem, params, hold_tolerance)
         params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
+        problem = replace(problem, pose_free=free_rotations)
+        if not blended:
+            params, it4, ok4 = _minimise(method, replace(problem, solve_globals=False), params, iterations_cap,
+                                         deadline, ftol=1e-10)
+            it3, ok3 = it3 + it4, ok3 and ok4
         it2, ok2 = it2 + it3, ok2 and ok3
     # Step 5 (an extension, ``blended``): with the skeleton held, each marker's shares of its joint's parent and
     # children, with the poses and local positions. Solved with the bone translations free, the weights trade against

@@ -37,10 +37,11 @@ class SolveConfig:
     # (dual-quaternion blending) with the skeleton held (docs/design.md, sessions 7 and 8); "rigid": the paper's
     # markers only.
     markers: str = "blended"
-    # Millimetres (None: off): each scan's rotations that its markers do not need are held at the reference pose,
-    # where holding one adds less than this RMS over the markers it carries (a degree at 15 cm). On the virtual
-    # sessions every rotation the truth holds still adds 0.6-9 mm if held (the rigid markers' skin), every one it
-    # turns 7 mm or more (docs/solve-accuracy.md, session 10).
+    # Millimetres (None: off): while the skeleton is solved, each scan's rotations that its markers do not need are
+    # held at the reference pose, where holding one adds less than this RMS over the markers it carries (about a
+    # degree at 15 cm). On six virtual morphs, holding a rotation the truth holds still adds up to 2.3 mm (the
+    # clavicle) to 9 mm (the elbow, its skin folding), holding one it turns 7 mm or more (docs/solve-accuracy.md,
+    # session 10).
     hold_mm: float | None = 3.0
 
     def as_dict(self) -> dict:
