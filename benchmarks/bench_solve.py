@@ -5,7 +5,8 @@ never seen are left out) three ways, in one process on the same machine: ``lm`` 
 ``lbfgsb`` (L-BFGS-B with the analytic gradient, the paper's method) and ``lbfgsb-fd`` (L-BFGS-B
 with finite-difference gradients, cut off after ``fd_seconds``), ``lm_cauchy``, LM with the solve
 stage's default loss (Cauchy at the least-squares RMS, which refines the least-squares fit), and ``lm_stage``, the
-stage's whole default solve (that loss, the markerset's mirror pairs, and the skin blend weights solved last).
+stage's whole default solve (that loss, the markerset's mirror pairs, the rotations the markers do not need held
+while the skeleton is solved, and the skin blend weights solved last).
 Keys ``solve.lm.seconds``,
 ``solve.lbfgsb.seconds`` and ``solve.speedup_vs_lbfgsb`` are the project's stable ones
 (ARCHITECTURE §5); ``solve.lbfgsb.cost_ratio`` is L-BFGS-B's final cost over LM's (>= 1: LM got
@@ -28,6 +29,7 @@ import numpy as np
 from pipeline.core.posesolve import MarkerObservations, SolveResult, solve
 from pipeline.session import load_markerset
 from pipeline.skeleton import load_skeleton
+from pipeline.stages.solve import SolveConfig
 
 
 def truth_observations(session_dir: str | os.PathLike[str], pairs: bool = False) -> MarkerObservations:
@@ -71,8 +73,9 @@ def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
     # Scans where the hand is nearly hidden are solved anyway, as the solve stage does.
     lm = solve(spec, obs, method="lm", underdetermined="allow")
     lm_cauchy = solve(spec, obs, method="lm", robust="cauchy", underdetermined="allow")
+    hold = SolveConfig().hold_mm
     lm_stage = solve(spec, truth_observations(session_dir, pairs=True), method="lm", robust="cauchy",
-                     underdetermined="allow", blended=True)
+                     underdetermined="allow", blended=True, hold_tolerance=hold / 1000 if hold else None)
     out: dict[str, Any] = {
         "solve.session": str(Path(session_dir).resolve()), "solve.scans": len(obs.scans),
         "solve.markers": len(obs.labels), "solve.observations": int(np.isfinite(obs.positions[..., 0]).sum()),

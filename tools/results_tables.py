@@ -109,7 +109,8 @@ def speeds_table(r: dict[str, Any]) -> str:
          f"LM {_f(g('solve.lm_cauchy.seconds'), 1)} s",
          f"LM least squares in that process {_f(g('solve.lm_cauchy.lm_seconds'), 1)} s",
          f"{_f(g('solve.lm_cauchy.seconds_vs_lm'))}x the time"),
-        ("solve, same, the stage's whole default (that loss, mirror pairs, skin blend weights last; that process)",
+        ("solve, same, the stage's whole default (that loss, mirror pairs, holds for the skeleton, skin weights last; "
+         "that process)",
          f"LM {_f(g('solve.lm_stage.seconds'), 1)} s, {_f(g('solve.lm_stage.rms_mm'))} mm",
          f"LM least squares in that process {_f(g('solve.lm_stage.lm_seconds'), 1)} s",
          f"{_f(g('solve.lm_stage.seconds_vs_lm'))}x the time"),
