@@ -203,7 +203,8 @@ def cmd_solve(args: argparse.Namespace) -> int:
                   f"{rig.get('seconds', 0):.1f} s; outliers: {', '.join(rig.get('outliers', [])) or 'none'}; "
                   f"unused markers: {', '.join(rig.get('unused_markers', [])) or 'none'}")
     if rig.get("held"):
-        console.print(f"held at the reference pose (the markers did not need them, {rig.get('hold_mm', 0):g} mm): "
+        console.print(f"held at the reference pose while the skeleton was solved (the markers did not need them, "
+                      f"{rig.get('hold_mm', 0):g} mm): "
                       f"{_held_summary(rig['held'])}")
     blend = rig.get("blend_by_joint", {})
     if blend:

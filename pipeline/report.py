@@ -493,6 +493,8 @@ def _solve(ctx: _Context) -> str:
         ("seconds", _num(report.get("seconds"), 1)),
         ("outliers", len(list(report.get("outliers", [])))),
         ("joints underdetermined in a scan", len(list(report.get("underdetermined", [])))),
+        ("rotations held for the skeleton (tolerance, mm)",
+         f"{len(list(report.get('held', [])))} ({_num(report.get('hold_mm', 0.0))})"),
         ("markers not used", ", ".join(report.get("unused_markers", [])) or "none"),
     ], numeric=(False, False))
     parts = ['<div class="tables">', head, _truth_rows(ctx, "solve")]
@@ -521,10 +523,15 @@ def _solve(ctx: _Context) -> str:
     for u in report.get("underdetermined", []):
         scan, _, joint = str(u).partition(":")
         under.setdefault(scan, []).append(joint)
-    parts.append(table(("scan", "data set", "residual RMS (mm)", "outliers (label:distance)", "underdetermined"),
+    held: dict[str, list[str]] = {}
+    for h in report.get("held", []):
+        scan, _, joint = str(h).partition(":")
+        held.setdefault(scan, []).append(joint)
+    parts.append(table(("scan", "data set", "residual RMS (mm)", "outliers (label:distance)", "underdetermined",
+                        "held for the skeleton"),
                        [(s, datasets.get(s, ""), _num(v), ", ".join(outliers.get(s, [])),
-                         ", ".join(under.get(s, []))) for s, v in per_scan.items()],
-                       "marker residual per scan", numeric=(False, False, True, False, False)))
+                         ", ".join(under.get(s, [])), ", ".join(held.get(s, []))) for s, v in per_scan.items()],
+                       "marker residual per scan", numeric=(False, False, True, False, False, False)))
     return "".join(parts)
 
 
