@@ -73,9 +73,8 @@ def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
     # Scans where the hand is nearly hidden are solved anyway, as the solve stage does.
     lm = solve(spec, obs, method="lm", underdetermined="allow")
     lm_cauchy = solve(spec, obs, method="lm", robust="cauchy", underdetermined="allow")
-    hold = SolveConfig().hold_mm
     lm_stage = solve(spec, truth_observations(session_dir, pairs=True), method="lm", robust="cauchy",
-                     underdetermined="allow", blended=True, hold_tolerance=hold / 1000 if hold else None)
+                     underdetermined="allow", blended=True, hold_tolerance=SolveConfig().hold_tolerance)
     out: dict[str, Any] = {
         "solve.session": str(Path(session_dir).resolve()), "solve.scans": len(obs.scans),
         "solve.markers": len(obs.labels), "solve.observations": int(np.isfinite(obs.positions[..., 0]).sum()),

@@ -175,6 +175,17 @@ def cmd_displace(args: argparse.Namespace) -> int:
     return 0
 
 
+def _millimetres_or_off(text: str) -> float:
+    """``--hold``'s value: millimetres, zero or more (0: off)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected millimetres, got '{text}'") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected zero (off) or positive millimetres, got {text}")
+    return value
+
+
 def _held_summary(held: list[str]) -> str:
     """``["scan:joint", ...]`` as "joint in N scans, ..." in the order the joints first appear."""
     counts: dict[str, int] = {}
@@ -412,7 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="blended (default): once the skeleton is solved with rigid markers, each marker's skin "
                         "weights on its joint's parent and children too (dual-quaternion blending), for IK that "
                         "follows the skin; rigid: the paper's markers")
-    p.add_argument("--hold", type=float, default=3.0, metavar="MM",
+    p.add_argument("--hold", type=_millimetres_or_off, default=3.0, metavar="MM",
                    help="hold each scan's rotations that its markers do not need at the reference pose: those whose "
                         "hold adds less than MM RMS at the markers they carry (default 3; 0: every rotation free)")
     p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")

@@ -475,6 +475,15 @@ def _markers(ctx: _Context) -> str:
             table(headers, rows, "dots per scan", numeric=(False, False, *([True] * 7))))
 
 
+def _joints_by_scan(pairs) -> dict[str, list[str]]:
+    """The solve report's ``"scan:joint"`` pairs as scan -> joints, in their order."""
+    out: dict[str, list[str]] = {}
+    for pair in pairs:
+        scan, _, joint = str(pair).partition(":")
+        out.setdefault(scan, []).append(joint)
+    return out
+
+
 def _solve(ctx: _Context) -> str:
     from pipeline.usd.skeleton import read_skeleton
 
@@ -519,14 +528,7 @@ def _solve(ctx: _Context) -> str:
     for o in report.get("outliers", []):
         scan, _, rest = str(o).partition(":")
         outliers.setdefault(scan, []).append(rest)
-    under: dict[str, list[str]] = {}
-    for u in report.get("underdetermined", []):
-        scan, _, joint = str(u).partition(":")
-        under.setdefault(scan, []).append(joint)
-    held: dict[str, list[str]] = {}
-    for h in report.get("held", []):
-        scan, _, joint = str(h).partition(":")
-        held.setdefault(scan, []).append(joint)
+    under, held = _joints_by_scan(report.get("underdetermined", [])), _joints_by_scan(report.get("held", []))
     parts.append(table(("scan", "data set", "residual RMS (mm)", "outliers (label:distance)", "underdetermined",
                         "held for the skeleton"),
                        [(s, datasets.get(s, ""), _num(v), ", ".join(outliers.get(s, [])),

@@ -44,6 +44,11 @@ class SolveConfig:
     # session 10).
     hold_mm: float | None = 3.0
 
+    @property
+    def hold_tolerance(self) -> float | None:
+        """``hold_mm`` in metres, as :func:`~pipeline.core.posesolve.solve` takes it (None: off)."""
+        return None if self.hold_mm is None else self.hold_mm / 1000
+
     def as_dict(self) -> dict:
         # "skin" names the blended model's form, so a rig of an earlier form (session 7's one linear weight on the
         # parent) is not taken for current.
@@ -153,11 +158,8 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
     if config.markers not in MARKER_MODELS:
         raise InputError("solve.markers", f"unknown marker model '{config.markers}' "
                                           f"(known: {', '.join(MARKER_MODELS)})")
-    if config.hold_mm is not None and not config.hold_mm > 0:
-        raise InputError("solve.hold_mm", f"must be positive millimetres, or off (got {config.hold_mm})")
     result = solve(spec, obs, method=config.method, robust=config.robust, underdetermined="allow",
-                   blended=config.markers == "blended",
-                   hold_tolerance=None if config.hold_mm is None else config.hold_mm / 1000)
+                   blended=config.markers == "blended", hold_tolerance=config.hold_tolerance)
 
     names = list(spec.names)  # the solver's joint order: the template's, parents first
     parents = [names.index(j.parent) if j.parent else -1 for j in spec.joints]
