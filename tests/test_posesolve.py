@@ -222,7 +222,8 @@ def test_the_prior_holds_only_what_the_markers_leave_open(spec):
     """A clavicle that turns in no scan leaves its centre anywhere along the arm's chain: the clavicle's and the
     shoulder's translations trade against each other and only their sum (where the shoulder turns) is decided.
     On a subject 10 % larger than the template the prior must hold only the split at the template's, and let the
-    markers place the shoulder: holding each translation where it cannot be decided alone would hold both."""
+    markers place the shoulder: holding each translation where it cannot be decided alone would hold both. The split
+    is held at the template's scaled to the subject (the scale the decided bones give), not at its own size."""
     big = _truth(seed=4, scale=1.1, still=("l_clavicle",))
     model = big.model
     clavicle, shoulder = model.index("l_clavicle"), model.index("l_shoulder")
@@ -236,8 +237,26 @@ def test_the_prior_holds_only_what_the_markers_leave_open(spec):
     solved_sum, solved_split = chain(result.kinematics.bone_translations)
     _, template_split = chain(model.default_translations)
     np.testing.assert_allclose(solved_sum, true_sum, atol=1e-4)  # the shoulder centre, where the markers put it
-    np.testing.assert_allclose(solved_split, template_split, atol=2e-3)  # the rest, the template's
+    size = float(solved_split @ template_split / (template_split @ template_split))
+    np.testing.assert_allclose(solved_split, size * template_split, atol=1e-4)  # the rest, the template's shape
+    assert abs(size - 1.1) < 0.03  # at the subject's size
     assert np.abs(true_sum - chain(model.default_translations)[0]).max() > 0.01  # the template alone is far off
+
+
+def test_what_the_markers_leave_open_is_held_at_the_subjects_size(spec):
+    """A subject a third larger than the template whose wrists turn in no scan: the hand's markers ride the forearm
+    and the wrist's centre could be anywhere along it. The prior holds it where the template's is once scaled to
+    the subject: a tall subject's forearm as long as his decided bones say, not the template's 25 cm (measured on
+    the virtual tall male, seed 8: his wrist held 85 mm short of the truth at the template's own size)."""
+    tall = _truth(seed=6, scale=4 / 3, still=("l_wrist", "r_wrist"), noise=0.0005)
+    wrist = tall.model.index("l_wrist")
+    result = solve(spec, tall.observations)
+    assert result.converged and result.rms < 0.001
+    # Along the forearm (the template's x): across it the hinge's gauge and axis, which a still wrist leaves open.
+    solved, true = result.kinematics.bone_translations[wrist, 0], tall.kinematics.bone_translations[wrist, 0]
+    template = tall.model.default_translations[wrist, 0]
+    assert abs(template - true) > 0.07  # the template's own forearm
+    assert abs(solved - true) < 0.02  # the template at the subject's size (the truth has 1 cm of noise)
 
 
 @pytest.mark.parametrize("robust", [None, "cauchy"])

@@ -28,7 +28,9 @@ over the per-scan poses ``q``, the global kinematics ``k`` and the local marker 
    the template's bone lengths decide only where the markers cannot, not where they merely decide
    weakly (docs/solve-accuracy.md: the shoulder centre sits in a valley so flat that the template
    pulled it 8 mm off on exact rigid markers); what the markers leave centimetres uncertain (one arm
-   scan; how the shoulder's offset splits between the clavicle and the shoulder) stays at the template;
+   scan; how the shoulder's offset splits between the clavicle and the shoulder) stays at the template
+   scaled to the subject (:func:`_subject_scale`: a tall subject's undecided forearm as long as his
+   decided bones make it, not the template's);
 5. DOFs are scaled (the second trick): metres by 1 m and radians by pi, so all range over about
    [-1, 1], then by the number of transforms each moves (per-scan DOFs) or that number times the
    number of scans (global DOFs).
@@ -115,7 +117,7 @@ PRIOR_FLOOR = 0.01
 PRIOR_SPREAD = 0.01
 """Metres: the bone prior is loosened only along combinations of bone translations the markers leave at
 most this uncertain (a standard error, :func:`_prior_directions`); along the others it stays at the
-template, full weight. Measured: the quick virtual session's arm and shoulder bones have spreads of 2-9 mm,
+template scaled to the subject (:func:`_subject_scale`), full weight. Measured: the quick virtual session's arm and shoulder bones have spreads of 2-9 mm,
 a session with a single arm scan centimetres to decimetres."""
 
 
@@ -685,6 +687,16 @@ def _prior_directions(problem: _Problem, params: Params, translation: NDArray[np
     return basis, spread <= limit
 
 
+def _subject_scale(template: Array, solved: Array, decided: NDArray[np.bool_]) -> float:
+    """The scale of the template's skeleton that best matches the solution along the decided directions (least
+    squares over ``template (T,)`` and ``solved (T,)``, coordinates in :func:`_prior_directions`' basis, metres); 1
+    where none is decided. A subject a third taller than the template has bones about a third longer, the ones the
+    markers leave undecided too: the prior pulls those toward the template at the subject's size, not its own."""
+    t, s = template[decided], solved[decided]
+    norm = float(t @ t)
+    return float(t @ s) / norm if norm > 0.0 else 1.0
+
+
 def _split_shared(problem: _Problem, d_shared: Array) -> tuple[Array, Array]:
     k_count = problem.model.global_size if problem.solve_globals else 0
     width = _marker_width(problem)
@@ -1114,7 +1126,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     :data:`PRIOR_FLOOR` times ``bone_prior``), and the solve resumed, until no bone
     translation moves more than ``prior_tolerance`` metres in a round: the template's lengths
     steer the first solve out of a far start, the markers decide the answer (0 rounds: the
-    template's pull stays, 8 to 17 mm on the upper arm of the virtual subject). ``mirror_weight``: each of
+    template's pull stays, 8 to 17 mm on the upper arm of the virtual subject); along the others the prior is
+    re-centred on the template scaled to the subject (the scale the decided combinations give). ``mirror_weight``: each of
     ``observations.mirror_pairs`` adds ``sqrt(mirror_weight) (m_a - diag(-1, 1, 1) m_b)`` to the objective (as
     many observations' worth), which puts the midline where the paint is symmetric (0: the pairs are ignored;
     docs/design.md). ``blended``: after all that, with the kinematics held, solve each marker's skin weights on its
@@ -1235,7 +1248,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         it2, ok2 = it2 + it3, ok2 and ok3
     # Loosen the prior only along the combinations of bone translations the markers decide (re-judged each
     # round: as the loosened bones settle the misfit drops and more may qualify); along the others it stays
-    # at the template, at full weight.
+    # at the template scaled to the subject, at full weight.
     decided_before = -1
     for k in range(prior_rounds if bone_prior > 0.0 and is_translation.any() else 0):
         before = params.glob.copy()
@@ -1243,8 +1256,10 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         if not decided.any():
             break
         weight = np.where(decided, bone_prior * max(prior_decay ** (k + 1), PRIOR_FLOOR), bone_prior)
-        # Each direction's centre: the solution's coordinate where the markers decide, the template's elsewhere.
-        target = np.where(decided, basis.T @ before, basis.T @ glob)
+        # Each direction's centre: the solution's coordinate where the markers decide, elsewhere the template's
+        # scaled to the subject (the scale the decided combinations give).
+        template = basis.T @ glob
+        target = np.where(decided, basis.T @ before, _subject_scale(template, basis.T @ before, decided) * template)
         centre = np.where(is_translation, basis @ target, glob)
         problem = replace(problem, prior_centre=centre, prior_rows=weight[:, None] * basis.T)
         params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
