@@ -23,6 +23,8 @@ import numpy as np
 SESSIONS = {
     "s0": (0, None), "s1": (1, None), "s2": (2, None), "mw": (0, "muscle=0.8,weight=0.3"),
     "s3": (3, "gender=0,height=0.3"), "s4": (4, "gender=1,height=0.7"),
+    "s5": (5, None), "s6": (6, "gender=1,muscle=0.7"), "s7": (7, "gender=0,weight=0.7"),
+    "s8": (8, "gender=1,height=0.9"),
 }
 """Name -> (seed, morph): the sessions of docs/solve-accuracy.md's tables."""
 

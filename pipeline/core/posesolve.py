@@ -117,8 +117,8 @@ PRIOR_FLOOR = 0.01
 PRIOR_SPREAD = 0.01
 """Metres: the bone prior is loosened only along combinations of bone translations the markers leave at
 most this uncertain (a standard error, :func:`_prior_directions`); along the others it stays at the
-template scaled to the subject (:func:`_subject_scale`), full weight. Measured: the quick virtual session's arm and shoulder bones have spreads of 2-9 mm,
-a session with a single arm scan centimetres to decimetres."""
+template scaled to the subject (:func:`_subject_scale`), full weight. Measured: the quick virtual session's arm and
+shoulder bones have spreads of 2-9 mm, a session with a single arm scan centimetres to decimetres."""
 
 
 @dataclass(frozen=True)
@@ -1127,23 +1127,22 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     translation moves more than ``prior_tolerance`` metres in a round: the template's lengths
     steer the first solve out of a far start, the markers decide the answer (0 rounds: the
     template's pull stays, 8 to 17 mm on the upper arm of the virtual subject); along the others the prior is
-    re-centred on the template scaled to the subject (the scale the decided combinations give). ``mirror_weight``: each of
-    ``observations.mirror_pairs`` adds ``sqrt(mirror_weight) (m_a - diag(-1, 1, 1) m_b)`` to the objective (as
-    many observations' worth), which puts the midline where the paint is symmetric (0: the pairs are ignored;
-    docs/design.md). ``blended``: after all that, with the kinematics held, solve each marker's skin weights on its
-    joint's parent and children (:mod:`pipeline.core.kinematics`; ``LocalMarkers.blend``) with the poses and local
-    positions, under the weak pull :data:`BLEND_PRIOR` toward rigid and ``blend_smoothing`` (metres per unit
-    weight, fading over ``blend_radius`` metres) toward the weights of the same joint's markers nearby, in least
-    squares (the robust loss kept lagging skin off the joint centres; with the skeleton held, the weights are what
-    should explain it): the skeleton is the rigid model's, the markers follow the skin better for IK (False: eq. 3's
-    rigid markers throughout). ``hold_tolerance`` (metres, None: off): once the skeleton is solved, each scan's
-    rotations that its markers do not need are held at the reference pose (:func:`_held_still`: holding one adds
-    less than this RMS over the markers it carries) and the skeleton solved again; then, the skeleton held, the
-    poses are refitted with every rotation free (in the blended step, or on their own). The held pairs are listed in
-    ``SolveResult.held``. A rotation the markers cannot tell from the skin's lag is otherwise where the rigid model
-    puts that lag, and the joint centres follow it (measured: a still clavicle turned 12 degrees about its length,
-    the shoulder 2.6 mm lateral; docs/solve-accuracy.md, session 10). ``max_iterations`` per solve
-    (default 200 for LM, 20000 for L-BFGS-B) and
+    re-centred on the template scaled to the subject (the scale the decided combinations give).
+    ``mirror_weight``: each of ``observations.mirror_pairs`` adds ``sqrt(mirror_weight) (m_a - diag(-1, 1, 1) m_b)`` to
+    the objective (as many observations' worth), which puts the midline where the paint is symmetric (0: the pairs are
+    ignored; docs/design.md). ``blended``: after all that, with the kinematics held, solve each marker's skin weights on
+    its joint's parent and children (:mod:`pipeline.core.kinematics`; ``LocalMarkers.blend``) with the poses and local
+    positions, under the weak pull :data:`BLEND_PRIOR` toward rigid and ``blend_smoothing`` (metres per unit weight,
+    fading over ``blend_radius`` metres) toward the weights of the same joint's markers nearby, in least squares (the
+    robust loss kept lagging skin off the joint centres; with the skeleton held, the weights are what should explain
+    it): the skeleton is the rigid model's, the markers follow the skin better for IK (False: eq. 3's rigid markers
+    throughout). ``hold_tolerance`` (metres, None: off): once the skeleton is solved, each scan's rotations that its
+    markers do not need are held at the reference pose (:func:`_held_still`: holding one adds less than this RMS over
+    the markers it carries) and the skeleton solved again; then, the skeleton held, the poses are refitted with every
+    rotation free (in the blended step, or on their own). The held pairs are listed in ``SolveResult.held``. A rotation
+    the markers cannot tell from the skin's lag is otherwise where the rigid model puts that lag, and the joint centres
+    follow it (measured: a still clavicle turned 12 degrees about its length, the shoulder 2.6 mm lateral;
+    docs/solve-accuracy.md, session 10). ``max_iterations`` per solve (default 200 for LM, 20000 for L-BFGS-B) and
     ``max_seconds`` (both solves together) bound the work; hitting either leaves ``converged`` false.
 
     InputErrors: no reference scan, a marker never seen, a marker on an unknown joint, a scan
