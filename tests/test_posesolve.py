@@ -259,6 +259,23 @@ def test_what_the_markers_leave_open_is_held_at_the_subjects_size(spec):
     assert abs(solved - true) < 0.02  # the template at the subject's size (the truth has 1 cm of noise)
 
 
+def test_the_subjects_scale_is_read_only_from_what_the_markers_decide():
+    """The scale of the template along the decided directions (least squares), bounded; 1 where they hold too little
+    of the template to say how large the subject is (a session of the reference scan alone decides one direction
+    across the bones: read from it, the skeleton came out 10^9 m long)."""
+    from pipeline.core.posesolve import SCALE_SHARE, SUBJECT_SCALES, _subject_scale
+
+    template = np.array([0.25, 0.27, 0.15, 0.2, 0.0, 0.001])
+    solved = 1.3 * template + np.array([0.0, 0.0, 0.0, 0.0, 0.05, -0.2])  # the last two: the undecided ones
+    decided = np.array([True, True, True, True, False, False])
+    assert _subject_scale(template, solved, decided) == pytest.approx(1.3, abs=1e-12)
+    assert _subject_scale(template, 3.0 * template, decided) == SUBJECT_SCALES[1]
+    sideways = np.array([False, False, False, False, True, True])  # 1e-6 of the template's squared length
+    assert float(template[sideways] @ template[sideways]) < SCALE_SHARE * float(template @ template)
+    assert _subject_scale(template, solved, sideways) == 1.0
+    assert _subject_scale(template, solved, np.zeros(6, dtype=bool)) == 1.0
+
+
 @pytest.mark.parametrize("robust", [None, "cauchy"])
 def test_both_methods_reach_the_same_minimum(spec, robust):
     truth = _truth(seed=2, datasets=("arm", "shoulder", "torso"), noise=0.001)  # small: L-BFGS-B is slow

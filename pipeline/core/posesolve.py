@@ -114,6 +114,13 @@ from a fit that was near it already, and settles in 5-12."""
 PRIOR_FLOOR = 0.01
 """The bone prior's weight never drops below this share of ``bone_prior`` in the re-centred rounds
 (:func:`solve`)."""
+SCALE_SHARE = 0.5
+"""The least share of the template's squared bone length that the decided directions must hold for the subject's
+scale to be read from them (:func:`_subject_scale`). Measured: 0.75-0.98 on the virtual sessions, 1e-28 on a session
+of the reference scan alone."""
+SUBJECT_SCALES = (0.5, 2.0)
+"""The range of the subject's scale relative to the template (:func:`_subject_scale`): no adult is half or twice its
+size (the virtual subjects: 0.75-1.24)."""
 PRIOR_SPREAD = 0.01
 """Metres: the bone prior is loosened only along combinations of bone translations the markers leave at
 most this uncertain (a standard error, :func:`_prior_directions`); along the others it stays at the
@@ -689,12 +696,17 @@ def _prior_directions(problem: _Problem, params: Params, translation: NDArray[np
 
 def _subject_scale(template: Array, solved: Array, decided: NDArray[np.bool_]) -> float:
     """The scale of the template's skeleton that best matches the solution along the decided directions (least
-    squares over ``template (T,)`` and ``solved (T,)``, coordinates in :func:`_prior_directions`' basis, metres); 1
-    where none is decided. A subject a third taller than the template has bones about a third longer, the ones the
-    markers leave undecided too: the prior pulls those toward the template at the subject's size, not its own."""
+    squares over ``template (T,)`` and ``solved (T,)``, coordinates in :func:`_prior_directions`' basis, metres),
+    within :data:`SUBJECT_SCALES`. A subject a third taller than the template has bones about a third longer, the
+    ones the markers leave undecided too: the prior pulls those toward the template at the subject's size, not its
+    own. 1 where the decided directions hold less than :data:`SCALE_SHARE` of the template's squared length: they
+    do not say how large the subject is (a session of the reference scan alone decides one direction, across the
+    bones, and read from it the skeleton came out 10^9 m long)."""
     t, s = template[decided], solved[decided]
-    norm = float(t @ t)
-    return float(t @ s) / norm if norm > 0.0 else 1.0
+    held = float(t @ t)
+    if held < SCALE_SHARE * float(template @ template):
+        return 1.0
+    return float(np.clip(float(t @ s) / held, *SUBJECT_SCALES))
 
 
 def _split_shared(problem: _Problem, d_shared: Array) -> tuple[Array, Array]:
