@@ -4,7 +4,7 @@ Each quick session (seed and MakeHuman morph below) is synthesised and taken thr
 (kept under WORK), then its labelled markers are solved with each loss asked for, in memory, and measured
 against the session's true joint centres (reference pose):
 
-    .venv/bin/python tools/solve_sweep.py WORK [--loss none --loss cauchy] [--scale MM] [--session s3 ...]
+    .venv/bin/python tools/solve_sweep.py WORK [--loss none --loss cauchy] [--scale MM] [--hold MM] [--session s3 ...]
     .venv/bin/python tools/solve_sweep.py WORK --extra paper=build/paper   # an already built session too
 
 Per session and loss: each bone's signed error (mm, %), the left shoulder centre's error (x lateral, mm), the
@@ -19,6 +19,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from pipeline.stages.solve import SolveConfig
 
 SESSIONS = {
     "s0": (0, None), "s1": (1, None), "s2": (2, None), "mw": (0, "muscle=0.8,weight=0.3"),
@@ -46,8 +48,9 @@ def prepared(work: Path, name: str) -> Path:
     return work / name
 
 
-def measured(folder: Path, robust: str | None, scale: float | None) -> dict:
-    """The solve of ``folder``'s labelled markers with one loss, against its truth (mm and %)."""
+def measured(folder: Path, robust: str | None, scale: float | None, hold: float | None = None) -> dict:
+    """The solve of ``folder``'s labelled markers with one loss (and ``hold``, the solve's ``hold_tolerance`` in
+    metres), against its truth (mm and %)."""
     from pipeline.asset import checked_layout
     from pipeline.core.posesolve import solve
     from pipeline.evaluate.solve import bone_errors
@@ -59,7 +62,7 @@ def measured(folder: Path, robust: str | None, scale: float | None) -> dict:
     session = load_session(folder / "session")
     obs, _ = read_observations(session, checked_layout(folder / "asset", session.root))
     spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(obs.labels, obs.joints, strict=True)))
-    result = solve(spec, obs, robust=robust, robust_scale=scale, underdetermined="allow")
+    result = solve(spec, obs, robust=robust, robust_scale=scale, underdetermined="allow", hold_tolerance=hold)
     truth_dir = folder / "session" / "truth"
     true = dict(zip(truth_index(truth_dir)["joint_names"], scan_truth(truth_dir, session.reference_scan)[
         "joint_centres"], strict=True))
@@ -78,6 +81,8 @@ def main() -> None:
     parser.add_argument("work", type=Path)
     parser.add_argument("--loss", action="append", choices=("none", "cauchy", "soft_l1", "huber", "arctan"))
     parser.add_argument("--scale", type=float, help="the robust loss's scale, mm (default: the least-squares RMS)")
+    parser.add_argument("--hold", type=float, default=SolveConfig().hold_mm, metavar="MM",
+                        help="hold the rotations the markers do not need (mm; 0: off; default: the solve stage's)")
     parser.add_argument("--session", action="append", choices=tuple(SESSIONS))
     parser.add_argument("--extra", action="append", default=[], metavar="NAME=FOLDER",
                         help="a built session folder (session/ and asset/) to measure too")
@@ -87,7 +92,8 @@ def main() -> None:
     for loss in args.loss or ["none", "cauchy"]:
         worst = []
         for name, folder in folders.items():
-            m = measured(folder, None if loss == "none" else loss, args.scale / 1000 if args.scale else None)
+            m = measured(folder, None if loss == "none" else loss, args.scale / 1000 if args.scale else None,
+                         args.hold / 1000 if args.hold else None)
             worst.append(m["worst_pct"])
             print(f"{loss:7s} {name:6s} " + " ".join(f"{b} {mm:+.1f} mm ({pct:+.2f} %)" for b, (mm, pct)
                                                    in m["bones"].items())
