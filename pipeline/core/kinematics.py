@@ -43,7 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.core.dualquat import PointBlend, blend_points, blended_points
-from pipeline.core.rotations import matrix_to_quat, quat_to_matrix
+from pipeline.core.rotations import cross3, matrix_to_quat, quat_to_matrix
 
 if TYPE_CHECKING:
     from pipeline.skeleton import SkeletonSpec
@@ -393,21 +393,10 @@ def marker_jacobian(model: KinematicModel, params: Params, marker_joint: NDArray
     return MarkerJacobian(origin[:, marker_joint] + offset, d_pose, d_global, rot_m)
 
 
-def _columns_cross(columns: Array, vector: Array) -> Array:
-    """``columns (..., 3, N)`` each crossed with ``vector (..., 3)`` (leading axes broadcast): ``(..., 3, N)``.
-
-    The same products and differences as ``np.cross`` on the swapped axes (so the same bits), without its axis moves
-    and copies: the solve's Jacobians spent a fifth of the whole solve in ``np.cross`` (paper session, 4.8 of 22 s).
-    """
-    a0, a1, a2 = columns[..., 0, :], columns[..., 1, :], columns[..., 2, :]
-    b0, b1, b2 = vector[..., 0, None], vector[..., 1, None], vector[..., 2, None]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-2)
-
-
 def _carried(turn: Array, move: Array, offset: Array) -> Array:
     """Rates ``(..., 3, N)`` of points at ``offset (..., 3)`` from frames that turn at ``turn (..., 3, N)`` and whose
     origins move at ``move (..., 3, N)``: ``move + turn x offset``, column by column."""
-    return move + _columns_cross(turn, offset)
+    return move + cross3(turn, offset[..., None], axis=-2)
 
 
 def _frame_rates(model: KinematicModel, params: Params, rot: Array, origin: Array, axes: Array, d_axes: Array,
@@ -426,7 +415,7 @@ def _frame_rates(model: KinematicModel, params: Params, rot: Array, origin: Arra
         # rates (S, 3, n): world rotation rates of joint j's frame, which turn everything under j about j's origin.
         turn[:, under, :, cols] += rates[:, None]
         rel = origin[:, under] - origin[:, j, None]  # (S, H, 3)
-        move[:, under, :, cols] += _columns_cross(rates[:, None], rel)
+        move[:, under, :, cols] += cross3(rates[:, None], rel[..., None], axis=-2)
 
     for j in range(j_count):
         under = np.flatnonzero(model.below[j])

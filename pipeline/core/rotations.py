@@ -35,6 +35,18 @@ def _as_vec(v: ArrayLike, name: str) -> Array:
     return arr
 
 
+def cross3(a: Array, b: Array, axis: int = -1) -> Array:
+    """``a x b`` of 3-vectors laid along ``axis`` of both (the other axes broadcast), e.g. ``(N, 3)`` rows, or
+    ``(..., 3, N)`` columns with ``(..., 3, 1)``.
+
+    The same products and differences as ``np.cross``, so the same bits, without its axis moves and copies: the
+    solve's Jacobians had spent a fifth of the whole solve in ``np.cross`` (paper session, 4.8 of 22 s profiled).
+    """
+    a0, a1, a2 = np.moveaxis(a, axis, 0)
+    b0, b1, b2 = np.moveaxis(b, axis, 0)
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=axis)
+
+
 def quat_canonical(q: ArrayLike) -> Array:
     """Normalise ``q (..., 4)`` to unit length and flip it to the hemisphere ``w >= 0``."""
     q = _as_quat(q)

@@ -19,7 +19,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from pipeline.core.rotations import hamilton_product
+from pipeline.core.rotations import cross3, hamilton_product
 
 Array = NDArray[np.float64]
 
@@ -115,13 +115,6 @@ def dual_quaternion(points: ArrayLike, weights: sp.sparray | sp.spmatrix, rotati
     # this way (not 2 dual q* after re-orthogonalising) is Kavan's closed form for a blended dq.
     w0, v0 = b[:, :1], b[:, 1:4]
     we, ve = b[:, 4:5], b[:, 5:]
-    t = 2.0 * (w0 * ve - we * v0 + _cross(v0, ve))
-    c = 2.0 * _cross(v0, p)
-    return p + w0 * c + _cross(v0, c) + t
-
-
-def _cross(a: Array, b: Array) -> Array:
-    """Row-wise cross product of (N, 3) arrays (faster than np.cross for this shape)."""
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+    t = 2.0 * (w0 * ve - we * v0 + cross3(v0, ve))
+    c = 2.0 * cross3(v0, p)
+    return p + w0 * c + cross3(v0, c) + t
