@@ -475,12 +475,13 @@ def _markers(ctx: _Context) -> str:
             table(headers, rows, "dots per scan", numeric=(False, False, *([True] * 7))))
 
 
-def _joints_by_scan(pairs) -> dict[str, list[str]]:
-    """The solve report's ``"scan:joint"`` pairs as scan -> joints, in their order."""
+def _by_scan(entries) -> dict[str, list[str]]:
+    """The solve report's ``"scan:..."`` entries (``scan:joint`` pairs, ``scan:label:distance`` outliers) as scan ->
+    what follows the scan, in their order."""
     out: dict[str, list[str]] = {}
-    for pair in pairs:
-        scan, _, joint = str(pair).partition(":")
-        out.setdefault(scan, []).append(joint)
+    for entry in entries:
+        scan, _, rest = str(entry).partition(":")
+        out.setdefault(scan, []).append(rest)
     return out
 
 
@@ -524,11 +525,7 @@ def _solve(ctx: _Context) -> str:
                              _num(v["error_pct"])) for b, v in bones.items()], "bone lengths against the truth"))
     parts.append("</div>")
     per_scan = dict(report.get("residual_scan_mm", {}))
-    outliers: dict[str, list[str]] = {}
-    for o in report.get("outliers", []):
-        scan, _, rest = str(o).partition(":")
-        outliers.setdefault(scan, []).append(rest)
-    under, held = _joints_by_scan(report.get("underdetermined", [])), _joints_by_scan(report.get("held", []))
+    outliers, under, held = (_by_scan(report.get(key, [])) for key in ("outliers", "underdetermined", "held"))
     parts.append(table(("scan", "data set", "residual RMS (mm)", "outliers (label:distance)", "underdetermined",
                         "held for the skeleton"),
                        [(s, datasets.get(s, ""), _num(v), ", ".join(outliers.get(s, [])),

@@ -1269,8 +1269,8 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         weight = np.where(decided, bone_prior * max(prior_decay ** (k + 1), PRIOR_FLOOR), bone_prior)
         # Each direction's centre: the solution's coordinate where the markers decide, elsewhere the template's
         # scaled to the subject (the scale the decided combinations give).
-        template = basis.T @ glob
-        target = np.where(decided, basis.T @ before, _subject_scale(template, basis.T @ before, decided) * template)
+        solved, template = basis.T @ before, basis.T @ glob
+        target = np.where(decided, solved, _subject_scale(template, solved, decided) * template)
         centre = np.where(is_translation, basis @ target, glob)
         problem = replace(problem, prior_centre=centre, prior_rows=weight[:, None] * basis.T)
         params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
