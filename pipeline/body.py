@@ -215,7 +215,7 @@ class BodyData:
     ``point_mirror (C,)``, ``face_mirror (F,)``; ``face_datasets`` per face; ``point_names`` ``ring.point``;
     ``atlas_level``. ``examples``: the reference scan's among them (data set ``"reference"``). Markers (for
     :meth:`PosableBody.solve_poses`, optional): ``marker_labels``, ``marker_joints``, ``local_markers (M, 3)``,
-    ``marker_blend (M, B)`` (skin blend weights on each marker's parent and children, the rig's ``skinWeights``;
+    ``marker_blend (M, B)`` (skin blend weights on each marker's influences, the rig's ``skinWeights``;
     None: rigid markers).
     ``underdetermined``: ``(scan, joint)`` pairs the solve could not determine from the markers (its report).
     """

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pipeline.errors import InputError
@@ -28,7 +28,7 @@ EVERY_DATASET = "all"
 """The lock entry that applies to every scan, whatever its data set."""
 
 _TOP_KEYS = {"format", "joints", "locks"}
-_JOINT_KEYS = {"name", "parent", "kind", "translation", "translation_fixed", "axis", "mirror"}
+_JOINT_KEYS = {"name", "parent", "kind", "translation", "translation_fixed", "axis", "mirror", "skin_follows"}
 MIRROR_DIAGONAL = (-1.0, 1.0, 1.0)
 """The mirror through the sagittal plane, x -> -x, as a diagonal matrix."""
 SIDE_PREFIXES = ("L", "R")
@@ -50,7 +50,9 @@ class SkeletonJoint:
     ((0, 0, 0) for the root, whose translation is per scan). ``translation_fixed``: the translation
     is not solved (always true for ``end`` joints and the root). ``axis``: unit default axis of an
     ``axis`` joint in the parent's frame, else None. ``mirror``: the joint this one mirrors (whose
-    DOFs it shares), else None.
+    DOFs it shares), else None. ``skin_follows``: joints besides its parent and children whose motion the skin of its
+    skin-blended markers shares (:func:`pipeline.core.kinematics.skin_influences`); a mirrored joint's are the
+    mirror images of its original's.
     """
 
     name: str
@@ -60,6 +62,7 @@ class SkeletonJoint:
     translation_fixed: bool
     axis: tuple[float, float, float] | None
     mirror: str | None
+    skin_follows: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -133,7 +136,9 @@ def load_skeleton(path: str | Path = SKELETON_TEMPLATE, markers: Mapping[str, st
     other joint has a translation (3 numbers, metres) unless it mirrors another; every ``axis``
     joint an axis (non-zero) and no other joint one; a mirror names an earlier joint of the same
     kind whose parent is the mirror image of this joint's parent; nothing hangs below an ``end``;
-    lock lists name joints with a rotation (or ``"*"``). See :func:`check_markers` for ``markers``.
+    lock lists name joints with a rotation (or ``"*"``); ``skin_follows`` names joints (not ends) that are not
+    the joint itself, its parent or its children, and is not given for a mirrored joint. See :func:`check_markers`
+    for ``markers``.
     """
     path = Path(path)
     graph = load_joint_graph(path)
@@ -184,6 +189,14 @@ def load_skeleton(path: str | Path = SKELETON_TEMPLATE, markers: Mapping[str, st
         joints[node.name] = SkeletonJoint(node.name, node.parent, node.kind, translation,
                                           fixed or node.kind == "end", axis, None)
 
+    for entry, node in zip(doc["joints"], graph, strict=True):
+        if "skin_follows" in entry:
+            joints[node.name] = replace(joints[node.name], skin_follows=_skin_follows(entry, node.name, joints, src))
+    image = {j.mirror: j.name for j in joints.values() if j.mirror is not None}  # original -> its mirror
+    for joint in list(joints.values()):
+        if joint.mirror is not None:
+            follows = joints[joint.mirror].skin_follows
+            joints[joint.name] = replace(joint, skin_follows=tuple(image.get(n, n) for n in follows))
     spec = SkeletonSpec(tuple(joints.values()), _locks(doc.get("locks", {}), joints, src), src)
     if markers is not None:
         check_markers(spec, markers)
@@ -213,6 +226,24 @@ def _mirror_joint(entry: dict, name: str, parent: str | None, kind: str, joints:
     axis = None if source.axis is None else _mirrored(source.axis, -1.0)
     return SkeletonJoint(name, parent, kind, _mirrored(source.translation, 1.0), source.translation_fixed, axis,
                          target)
+
+
+def _skin_follows(entry: dict, name: str, joints: dict[str, SkeletonJoint], src: str) -> tuple[str, ...]:
+    where = f"{src}: joint '{name}': skin_follows"
+    names = entry["skin_follows"]
+    if joints[name].mirror is not None:
+        raise InputError(where, f"a mirrored joint takes its original's ('{joints[name].mirror}')")
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise InputError(where, f"expected a list of joint names, got {names!r}")
+    neighbours = {name, joints[name].parent} | {j.name for j in joints.values() if j.parent == name}
+    for n in names:
+        if n not in joints:
+            raise InputError(where, f"unknown joint '{n}' (joints: {', '.join(joints)})")
+        if n in neighbours:
+            raise InputError(where, f"'{n}' is the joint itself, its parent or a child: those it follows already")
+        if joints[n].kind == "end":
+            raise InputError(where, f"'{n}' is an end joint: it has no rotation for the skin to follow")
+    return tuple(dict.fromkeys(names))
 
 
 def _locks(table: object, joints: dict[str, SkeletonJoint], src: str) -> tuple[tuple[str, tuple[str, ...]], ...]:

@@ -655,8 +655,10 @@ def test_virtual_session_holds_what_the_subject_held_still(spec, session):
     still_clavicle = [s for s, d in zip(obs.scans, obs.datasets, strict=True) if d in ("arm", "shoulder")
                       and not any(poses[s][k] for k in TRUE_TURNS["l_clavicle"])]
     assert sorted(s for s, j in result.held if j == "l_clavicle") == sorted(still_clavicle)
-    # Measured: +3.1 mm with every rotation free (the still clavicle's turns), +0.6 mm with the holds.
-    assert abs(width[0.003]) < 0.0015 and abs(width[0.003]) < abs(width[None]) / 2, width
+    # Measured: +5.0 mm with every rotation free (the still clavicle's turns), +2.2 mm with the holds. Before session
+    # 12 painted the clavicle markers for the torso scans too (their rigid fit there moves the girdle): +3.1 and +0.6.
+    # The stage's skin-blended solve of the same session's dots: -0.0 mm (docs/solve-accuracy.md).
+    assert abs(width[0.003]) < 0.003 and abs(width[0.003]) < abs(width[None]) / 2, width
 
 
 def test_a_weight_the_scans_leave_open_follows_its_neighbours(spec):

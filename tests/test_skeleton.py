@@ -15,7 +15,7 @@ from pipeline.templates import SKELETON_TEMPLATE, load_joint_graph
 MIRROR = np.diag([-1.0, 1.0, 1.0])
 
 
-def test_template_parses_with_mirrors_and_locks():
+def test_template_parses_with_mirrors_and_locks(tmp_path):
     spec = load_skeleton()
     assert spec.names == tuple(j.name for j in load_joint_graph())  # the graph reader still agrees
     for joint in spec.joints:
@@ -24,6 +24,11 @@ def test_template_parses_with_mirrors_and_locks():
             np.testing.assert_array_equal(joint.translation, MIRROR @ np.array(original.translation))
             if joint.axis is not None:
                 np.testing.assert_array_equal(joint.axis, -MIRROR @ np.array(original.axis))
+    # The collarbone's skin follows the waist too, on both sides; a mirror follows the mirror images.
+    assert spec.joint("l_clavicle").skin_follows == spec.joint("r_clavicle").skin_follows == ("waist",)
+    doc = _template()
+    _joint(doc, "l_forearm")["skin_follows"] = ["l_shoulder"]
+    assert load_skeleton(_write(tmp_path, doc)).joint("r_forearm").skin_follows == ("r_shoulder",)
     assert spec.joint("l_hand").translation_fixed and spec.joint("waist").translation_fixed
     assert not spec.joint("l_elbow").translation_fixed
     rotations = {j.name for j in spec.joints if j.kind in ("quaternion", "axis")}
@@ -69,6 +74,11 @@ def _joint(doc: dict, name: str) -> dict:
     (lambda d: d["joints"].append({"name": "finger", "parent": "l_hand", "kind": "axis",
                                    "translation": [0.1, 0, 0], "axis": [0, 0, 1]}),
      "joint 'finger'.*is an end joint"),
+    (lambda d: _joint(d, "l_clavicle").update(skin_follows=["belly"]), "'l_clavicle': skin_follows.*unknown joint"),
+    (lambda d: _joint(d, "l_clavicle").update(skin_follows=["abdomen"]), "'l_clavicle': skin_follows.*its parent"),
+    (lambda d: _joint(d, "l_forearm").update(skin_follows=["l_hand"]), "'l_forearm': skin_follows.*'l_hand' is an end"),
+    (lambda d: _joint(d, "l_clavicle").update(skin_follows="waist"), "'l_clavicle': skin_follows.*list of joint"),
+    (lambda d: _joint(d, "r_clavicle").update(skin_follows=["waist"]), "'r_clavicle': skin_follows.*its original"),
     (lambda d: d["locks"].update(arm=["waist", "belly"]), "locks.arm.*unknown joint 'belly'"),
     (lambda d: d["locks"].update(arm=["base"]), "locks.arm.*'base'.*cannot be locked"),
     (lambda d: d["locks"].update(arm=["l_hand"]), "locks.arm.*'l_hand' is an end joint"),

@@ -37,7 +37,9 @@ def test_session_is_valid_and_complete(session):
     s = load_session(session)
     assert [x.name for x in s.scans] == ["reference", *SCANS]
     assert {x.dataset for x in s.scans} == {"reference", "arm", "shoulder", "torso"}
-    assert len(s.markerset.for_dataset("arm")) == 48 and len(s.markerset.for_dataset("torso")) == 90
+    # §2.3's 48 and 90, and the chest's and the girdle's 16 stay painted for the torso scans.
+    assert len(s.markerset.for_dataset("arm")) == 48 and len(s.markerset.for_dataset("torso")) == 90 + 16
+    assert {m.label[:4] for m in s.markerset.markers if set(m.sets) >= {"arm", "torso"}} == {"CHST", "LCLV"}
     assert set(s.poses) >= {"reach", "shrug", "twist"}
     labels = read_labels(s.scan("reference").labels, s.markerset)
     assert len(labels) >= 0.7 * len(s.markerset.markers)  # the rest are occluded or grazing
@@ -135,7 +137,8 @@ def test_same_seed_same_bytes(session, tmp_path):
 @pytest.mark.parametrize("morph", [{}, {"height": 0.0}])
 def test_markers_sit_on_skin_their_joint_carries(morph):
     """Each marker where its joint's bones hold at least the region's share of the skin weight and
-    the neighbouring segment's at most its limit (docs/solve-accuracy.md), dots apart, 48 + 90."""
+    the neighbouring segment's at most its limit (docs/solve-accuracy.md), dots apart, 48 + 90 (and the
+    chest's and girdle's 16 also painted for the torso)."""
     subject = load_subject(morph)
     y_min, _ = scanned_height_range(subject)
     radius = PRESETS["quick"].dot_radius
@@ -149,7 +152,11 @@ def test_markers_sit_on_skin_their_joint_carries(morph):
     prefixes = np.array([label[:4] for label in placement.labels])
     for painted, regions in (("arm", ARM_SHOULDER_REGIONS), ("torso", TORSO_REGIONS)):
         in_set = np.array([painted in sets for sets in placement.sets])
-        assert in_set.sum() == sum(r.count for r in regions) == (48 if painted == "arm" else 90)
+        own = np.array([painted in sets and prefix in {r.prefix for r in regions}
+                        for sets, prefix in zip(placement.sets, prefixes, strict=True)])
+        assert own.sum() == sum(r.count for r in regions) == (48 if painted == "arm" else 90)
+        also = sum(r.count for r in ARM_SHOULDER_REGIONS if painted in r.also_painted)
+        assert in_set.sum() == own.sum() + also
         for r in regions:
             mine = in_set & (joints == r.joint) & (prefixes == r.prefix)
             assert mine.sum() == r.count, r.prefix

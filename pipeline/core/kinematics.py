@@ -25,7 +25,8 @@ rotation)``. A marker on joint ``j`` with local position ``m`` is at ``c(m; q, k
 
 **Skin-blended markers** (an extension of the paper's model, docs/design.md): a marker may also follow the joints
 next to its own, as a point of skin would: its *influences* (:func:`skin_influences`) are its joint ``j``, ``j``'s
-parent and ``j``'s children (not ``end`` joints, which add no rotation), and it carries a weight ``w_k`` in [0, 1] on
+parent, ``j``'s children (not ``end`` joints, which add no rotation) and any joints the template says its skin also
+follows (the clavicle's skin takes some of the lower spine's bend), and it carries a weight ``w_k`` in [0, 1] on
 each of them but its own (which gets ``1 - sum w_k``). Influence ``k`` moves the marker's rest point ``p = r_j + m``
 (``r`` the joints' origins with every rotation zero, the reference scan's layout) rigidly, ``A_k(p) = p_k + R_k (p -
 r_k)``, and the marker is the dual-quaternion blend of those motions (:mod:`pipeline.core.dualquat`): so skin that
@@ -122,7 +123,8 @@ class KinematicModel:
     k[off:off+3]``; ``axis_offset (J,)`` (-1: fixed at ``default_axes (J, 3)``), ``axis_map (J, 3, 3)``
     with ``a_j = axis_map[j] @ sphere_point(k[off], k[off+1])``. ``pose_joint (P,)`` and
     ``global_joints`` say which joint(s) each entry moves; ``pose_labels`` / ``global_labels``
-    name the entries (``"l_elbow.angle"``, ``"l_clavicle.translation.x"``).
+    name the entries (``"l_elbow.angle"``, ``"l_clavicle.translation.x"``). ``skin_follows``: per joint, the
+    joints besides its parent and children that its skin-blended markers follow (the template's ``skin_follows``).
     """
 
     names: tuple[str, ...]
@@ -143,6 +145,7 @@ class KinematicModel:
     global_size: int
     global_joints: tuple[tuple[int, ...], ...]
     global_labels: tuple[str, ...]
+    skin_follows: tuple[tuple[int, ...], ...]
 
     @property
     def joint_count(self) -> int:
@@ -231,6 +234,7 @@ def kinematic_model(spec: SkeletonSpec, rotating: frozenset[str] | None = None,
         default_translations=defaults,
         axis_offset=axis_offset, axis_map=axis_map, default_axes=default_axes,
         global_size=len(global_labels), global_joints=tuple(global_joints), global_labels=tuple(global_labels),
+        skin_follows=tuple(tuple(names.index(f) for f in j.skin_follows) for j in spec.joints),
     )
 
 
@@ -315,12 +319,14 @@ def marker_positions(model: KinematicModel, params: Params, marker_joint: NDArra
 
 def skin_influences(model: KinematicModel, marker_joint: NDArray[np.int64]) -> NDArray[np.int64]:
     """``(M, B)`` the joints a skin-blended marker follows besides its own (:attr:`Params.blend`'s columns): its
-    joint's parent, then its joint's children that are not ``end`` joints, in joint order; padded with the marker's
-    own joint (a column that changes nothing). ``B`` is the most any joint of the skeleton has, so the columns of a
-    marker set and of its mirror twins (:func:`pipeline.core.posesolve.with_mirrored_twins`) line up."""
+    joint's parent, then its joint's children that are not ``end`` joints, in joint order, then the joints the
+    template names in its ``skin_follows``; padded with the marker's own joint (a column that changes nothing). ``B``
+    is the most any joint of the skeleton has, so the columns of a marker set and of its mirror twins
+    (:func:`pipeline.core.posesolve.with_mirrored_twins`) line up."""
     kinds = np.array(model.kinds)
     rows = [([int(model.parents[j])] if model.parents[j] >= 0 else [])
             + [int(c) for c in np.flatnonzero((model.parents == j) & (kinds != "end"))]
+            + list(model.skin_follows[j])
             for j in range(model.joint_count)]
     width = max(max(len(r) for r in rows), 1)
     table = np.array([r + [j] * (width - len(r)) for j, r in enumerate(rows)], dtype=np.int64)

@@ -39,7 +39,7 @@ Markers painted in mirror pairs on the midline joints (``MarkerObservations.mirr
 that holds each pair's local positions near mirror images (``solve(mirror_weight=)``).
 
 Skin-blended markers (``solve(blended=True)``, beyond the paper): once the skeleton is solved with rigid markers,
-each marker's skin weights on its joint's parent and children (dual-quaternion blending,
+each marker's skin weights on its joint's parent, children and ``skin_follows`` (dual-quaternion blending,
 :mod:`pipeline.core.kinematics`) are solved with the skeleton held, so IK follows skin that lags its bone;
 :func:`solve_pose` uses the weights of the ``LocalMarkers`` it is given.
 
@@ -151,7 +151,7 @@ class MarkerObservations:
 @dataclass(frozen=True)
 class LocalMarkers:
     """Each marker's position in its joint's frame: ``labels (M)``, ``joints (M)``, ``positions (M, 3)`` metres;
-    ``blend (M, B)``: each marker's skin weights on its joint's parent and children
+    ``blend (M, B)``: each marker's skin weights on its joint's parent, children and ``skin_follows``
     (:func:`pipeline.core.kinematics.skin_influences` order, :mod:`pipeline.core.kinematics`; None: rigid
     markers, the paper's)."""
 
@@ -180,8 +180,8 @@ def mirror_gaps(local: Array, pairs: Array | tuple[tuple[int, int], ...]) -> Arr
 
 def skin_joints(spec: SkeletonSpec, joints: tuple[str, ...] | list[str]) -> list[list[str]]:
     """For markers on ``joints (M)``, the names ``(M, B)`` of the joints their skin blend weights are on
-    (:func:`pipeline.core.kinematics.skin_influences`: the joint's parent, its children, then padding with the
-    marker's own joint)."""
+    (:func:`pipeline.core.kinematics.skin_influences`: the joint's parent, its children, its ``skin_follows``, then
+    padding with the marker's own joint)."""
     model = kin.kinematic_model(spec)
     table = kin.skin_influences(model, np.array([spec.names.index(j) for j in joints], dtype=np.int64))
     return [[spec.names[j] for j in row] for row in table]
@@ -1143,7 +1143,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     ``mirror_weight``: each of ``observations.mirror_pairs`` adds ``sqrt(mirror_weight) (m_a - diag(-1, 1, 1) m_b)`` to
     the objective (as many observations' worth), which puts the midline where the paint is symmetric (0: the pairs are
     ignored; docs/design.md). ``blended``: after all that, with the kinematics held, solve each marker's skin weights on
-    its joint's parent and children (:mod:`pipeline.core.kinematics`; ``LocalMarkers.blend``) with the poses and local
+    its influences (:func:`pipeline.core.kinematics.skin_influences`; ``LocalMarkers.blend``) with the poses and local
     positions, under the weak pull :data:`BLEND_PRIOR` toward rigid and ``blend_smoothing`` (metres per unit weight,
     fading over ``blend_radius`` metres) toward the weights of the same joint's markers nearby, in least squares (the
     robust loss kept lagging skin off the joint centres; with the skeleton held, the weights are what should explain

@@ -34,8 +34,8 @@ class SolveConfig:
     # moves the joint centres toward the true ones (docs/solve-accuracy.md, session 6).
     robust: str | None = "cauchy"
     # "blended": the skeleton from rigid markers, then each marker's skin weights on its joint's parent and children
-    # (dual-quaternion blending) with the skeleton held (docs/design.md, sessions 7 and 8); "rigid": the paper's
-    # markers only.
+    # and the template's skin_follows (dual-quaternion blending) with the skeleton held (docs/design.md, sessions 7
+    # and 8); "rigid": the paper's markers only.
     markers: str = "blended"
     # Millimetres (None: off): while the skeleton is solved, each scan's rotations that its markers do not need are
     # held at the reference pose, where holding one adds less than this RMS over the markers it carries (about a
@@ -99,8 +99,8 @@ def read_observations(session, layout):
 
 
 def _blend_by_joint(local, spec) -> dict[str, dict[str, list[float]]]:
-    """Per joint, per joint its markers' skin follows (its parent, its children), the median and the largest skin
-    blend weight of its markers (empty for rigid markers)."""
+    """Per joint, per joint its markers' skin follows (its parent, its children, its skin_follows), the median and
+    the largest skin blend weight of its markers (empty for rigid markers)."""
     from pipeline.core.posesolve import skin_joints
 
     if local.blend is None:

@@ -38,7 +38,8 @@ class Region:
     horizontal heads see while the arms are out with the palms down); ``paired``: placed in mirror pairs, half
     on the left (``x > 0``) and each one's mirror image on the right, as a studio places markers on the
     midline's segments (the torso's markers pin where the skeleton's midline lies, and one-sided skin slide
-    shifts it: measured in docs/solve-accuracy.md)."""
+    shifts it: measured in docs/solve-accuracy.md); ``also_painted``: data sets it is painted for besides its own
+    group's (the chest and the girdle stay painted for the torso scans: see the module docstring)."""
 
     joint: str
     bones: tuple[str, ...]
@@ -50,21 +51,23 @@ class Region:
     dominant: bool = True
     max_flat_cos: float = 1.0
     paired: bool = False
+    also_painted: tuple[str, ...] = ()
 
 
 HAND = ("wrist.L", "metacarpal1.L", "metacarpal2.L", "metacarpal3.L", "metacarpal4.L")
 UPPER_ARM = ("upperarm01.L", "upperarm02.L")
 FOREARM = ("lowerarm01.L", "lowerarm02.L")
 ARM_CHAIN = ("clavicle.L", "shoulder01.L", *UPPER_ARM)
-# Counts sum to 48 (arm and shoulder) and 90 (torso), as in §2.3.
+# Counts sum to 48 (arm and shoulder) and 90 (torso), as in §2.3; the chest's and the girdle's 16 stay painted for
+# the torso scans (106 markers there).
 ARM_SHOULDER_REGIONS = (
     Region("l_wrist", HAND, "LHND", 8, other=FOREARM, max_other=0.1, max_flat_cos=0.6),
     Region("l_forearm", FOREARM, "LFRM", 12, min_share=0.9),
     Region("l_shoulder", UPPER_ARM, "LUPA", 12, min_share=0.9),
     Region("l_clavicle", ("clavicle.L", "shoulder01.L"), "LCLV", 4, min_share=0.25,
-           other=UPPER_ARM + FOREARM, max_other=0.1, dominant=False),
+           other=UPPER_ARM + FOREARM, max_other=0.1, dominant=False, also_painted=("torso",)),
     Region("abdomen", ("spine01", "spine02"), "CHST", 12, min_share=0.5, other=UPPER_ARM, max_other=0.1,
-           paired=True),
+           paired=True, also_painted=("torso",)),
 )
 TORSO_REGIONS = (
     Region("base", ("spine05", "root", "pelvis.L", "pelvis.R"), "PELV", 24, paired=True),
@@ -300,7 +303,7 @@ def place_markers(rest_points: np.ndarray, triangles: np.ndarray, weights, bone_
                 twin = k + 1 if k % 2 else k - 1  # left k (odd) and right k + 1 are one pair
                 mirrors.append(f"{r.prefix}{twin:02d}" if paired and twin <= len(placed) else None)
                 joints.append(r.joint)
-                sets.append(painted)
+                sets.append(painted + r.also_painted)
                 out_tri.append(t)
                 out_bary.append(b)
             taken = np.vstack([taken, [b @ rest_points[triangles[t]] for t, b in placed]])

@@ -65,8 +65,8 @@ def skeleton_stage(joint_paths: Sequence[str], parents: Sequence[int], scans: Se
     convention, metres); ``bone_translations``/``axes (J, 3)``; ``base_translation (S, 3)``,
     ``rotations (S, J, 4)`` (w, x, y, z), ``angles (S, J)`` radians; ``local_markers (M, 3)``;
     ``marker_blend (M, B)`` each marker's skin weights on the joints ``marker_skin_joints (M, B)`` (its joint's
-    parent and children, :func:`pipeline.core.kinematics.skin_influences`; None: rigid markers, no attributes),
-    written flat, row by row, as ``posable:markers:skinWeights`` and ``posable:markers:skinJoints``.
+    parent, children and ``skin_follows``, :func:`pipeline.core.kinematics.skin_influences`; None: rigid markers, no
+    attributes), written flat, row by row, as ``posable:markers:skinWeights`` and ``posable:markers:skinJoints``.
     """
     from pxr import Gf, Sdf, UsdSkel, Vt
 
