@@ -661,6 +661,17 @@ def test_virtual_session_holds_what_the_subject_held_still(spec, session):
     assert abs(width[0.003]) < 0.003 and abs(width[0.003]) < abs(width[None]) / 2, width
 
 
+def test_a_template_with_every_translation_fixed_solves(spec, exact):
+    """Every bone translation given (fixed at the truth's) and nothing global left but the axes, which the first solve
+    holds: the solve still runs (a data set then shares no column in its first steps) and recovers the markers."""
+    truth = exact.kinematics.bone_translations
+    fixed = replace(spec, joints=tuple(replace(j, translation=tuple(float(x) for x in truth[i]), translation_fixed=True)
+                                       if j.parent is not None else j for i, j in enumerate(spec.joints)))
+    result = solve(fixed, exact.observations, bone_prior=0.0)
+    assert result.rms < 1e-6
+    np.testing.assert_allclose(result.kinematics.bone_translations, truth, rtol=0, atol=1e-12)
+
+
 def test_a_weight_the_scans_leave_open_follows_its_neighbours(spec):
     """A forearm marker seen only in the reference scan and one arm scan, which leave its weight open (one scan's
     three coordinates for its position and weight): the smoothing between neighbouring markers' weights gives it its

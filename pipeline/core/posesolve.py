@@ -626,6 +626,8 @@ def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float, floa
         if g_count:
             reduced = vd.copy()
             for scans, cols in normal.groups:
+                if not cols.size:  # a data set whose scans share no column (nothing global solved yet)
+                    continue
                 w_g = normal.w[scans][:, :, cols]
                 a_w = u_inv[scans] @ w_g
                 reduced[np.ix_(cols, cols)] -= w_g.reshape(-1, cols.size).T @ a_w.reshape(-1, cols.size)
