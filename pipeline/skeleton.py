@@ -220,7 +220,7 @@ def _mirror_joint(entry: dict, name: str, parent: str | None, kind: str, joints:
     if parent_image != source.parent:
         raise InputError(where, f"its parent '{parent}' is not the mirror image of '{target}''s parent "
                                 f"'{source.parent}'")
-    if present := sorted(set(entry) & {"translation", "translation_fixed", "axis"}):
+    if present := sorted(set(entry) & {"translation", "translation_fixed", "axis", "skin_follows"}):
         raise InputError(where, f"a mirrored joint takes no '{present[0]}': it is derived from '{target}'")
     mirrored_by[target] = name
     axis = None if source.axis is None else _mirrored(source.axis, -1.0)
@@ -231,8 +231,6 @@ def _mirror_joint(entry: dict, name: str, parent: str | None, kind: str, joints:
 def _skin_follows(entry: dict, name: str, joints: dict[str, SkeletonJoint], src: str) -> tuple[str, ...]:
     where = f"{src}: joint '{name}': skin_follows"
     names = entry["skin_follows"]
-    if joints[name].mirror is not None:
-        raise InputError(where, f"a mirrored joint takes its original's ('{joints[name].mirror}')")
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise InputError(where, f"expected a list of joint names, got {names!r}")
     neighbours = {name, joints[name].parent} | {j.name for j in joints.values() if j.parent == name}

@@ -549,8 +549,9 @@ def _normal_equations(problem: _Problem, terms: _Terms, exact_loss: bool = False
     g_shared = np.concatenate(grads) if grads else np.zeros(0)
     _add_mirror_terms(problem, terms, free_m, k_count, v, g_shared)
     _add_smooth_terms(problem, terms, free_m, k_count, v, g_shared)
-    groups = tuple((scans, np.flatnonzero(np.any(w[scans] != 0.0, axis=(0, 1)))) for scans in problem.scan_groups)
-    return _Normal(u, g_pose, w, v, g_shared, groups)
+    columns = ((scans, np.flatnonzero(np.any(w[scans] != 0.0, axis=(0, 1)))) for scans in problem.scan_groups)
+    # A group whose rows touch no shared column (nothing global solved, its markers held) adds nothing.
+    return _Normal(u, g_pose, w, v, g_shared, tuple((scans, cols) for scans, cols in columns if cols.size))
 
 
 def _local_columns(problem: _Problem, free_m: NDArray[np.int64], k_count: int) -> NDArray[np.int64]:
@@ -604,6 +605,17 @@ def _add_smooth_terms(problem: _Problem, terms: _Terms, free_m: NDArray[np.int64
             v[mine[both], other[both]] -= root ** 2
 
 
+def _schur_reduced(normal: _Normal, v: Array, u_inv: Array) -> Array:
+    """``v - W^T U^-1 W`` ``(G, G)``: the shared block with every scan's own unknowns eliminated, ``u_inv (S, P, P)``
+    the inverted per-scan blocks (damped, or a pseudo-inverse), summed group by group over the columns each group's
+    rows touch (:class:`_Normal`)."""
+    reduced = v.copy()
+    for scans, cols in normal.groups:
+        w_g = normal.w[scans][:, :, cols]
+        reduced[np.ix_(cols, cols)] -= w_g.reshape(-1, cols.size).T @ (u_inv[scans] @ w_g).reshape(-1, cols.size)
+    return reduced
+
+
 def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float, float] | None:
     """Solve ``(H + lam D) d = -g`` by eliminating the per-scan blocks; ``D`` is Marquardt's diag(H).
 
@@ -624,13 +636,7 @@ def _damped_step(normal: _Normal, lam: float) -> tuple[Array, Array, float, floa
         u_inv = np.linalg.inv(ud)
         a_g = (u_inv @ normal.g_pose[..., None])[..., 0]
         if g_count:
-            reduced = vd.copy()
-            for scans, cols in normal.groups:
-                if not cols.size:  # a data set whose scans share no column (nothing global solved yet)
-                    continue
-                w_g = normal.w[scans][:, :, cols]
-                a_w = u_inv[scans] @ w_g
-                reduced[np.ix_(cols, cols)] -= w_g.reshape(-1, cols.size).T @ a_w.reshape(-1, cols.size)
+            reduced = _schur_reduced(normal, vd, u_inv)
             rhs = -(normal.g_shared - normal.w.reshape(-1, g_count).T @ a_g.ravel())
             d_shared = np.linalg.solve(reduced, rhs)
         else:
@@ -657,10 +663,7 @@ def _marker_curvature(problem: _Problem, params: Params) -> tuple[Array, float]:
     normal = _normal_equations(data, terms)
     k_count = problem.model.global_size
     u_inv = np.linalg.pinv(normal.u, hermitian=True)
-    reduced = normal.v.copy()
-    for scans, cols in normal.groups:
-        w_g = normal.w[scans][:, :, cols]
-        reduced[np.ix_(cols, cols)] -= w_g.reshape(-1, cols.size).T @ (u_inv[scans] @ w_g).reshape(-1, cols.size)
+    reduced = _schur_reduced(normal, normal.v, u_inv)
     h = reduced[:k_count, :k_count] - reduced[:k_count, k_count:] @ np.linalg.pinv(
         reduced[k_count:, k_count:], hermitian=True) @ reduced[k_count:, :k_count]
     sigma = float(np.sqrt(np.sum(terms.residual ** 2) / max(3 * int(problem.active.sum()), 1)))
