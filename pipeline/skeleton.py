@@ -28,7 +28,8 @@ EVERY_DATASET = "all"
 """The lock entry that applies to every scan, whatever its data set."""
 
 _TOP_KEYS = {"format", "joints", "locks"}
-_JOINT_KEYS = {"name", "parent", "kind", "translation", "translation_fixed", "axis", "mirror", "skin_follows"}
+_JOINT_KEYS = {"name", "parent", "kind", "translation", "translation_fixed", "translation_spread", "axis", "mirror",
+               "skin_follows"}
 MIRROR_DIAGONAL = (-1.0, 1.0, 1.0)
 """The mirror through the sagittal plane, x -> -x, as a diagonal matrix."""
 SIDE_PREFIXES = ("L", "R")
@@ -63,6 +64,7 @@ class SkeletonJoint:
     axis: tuple[float, float, float] | None
     mirror: str | None
     skin_follows: tuple[str, ...] = ()
+    translation_spread: float | None = None
 
 
 @dataclass(frozen=True)
@@ -163,7 +165,8 @@ def load_skeleton(path: str | Path = SKELETON_TEMPLATE, markers: Mapping[str, st
         if not isinstance(fixed, bool):
             raise InputError(where, f"translation_fixed must be true or false, got {fixed!r}")
         if i == 0:
-            if present := sorted(set(entry) & {"translation", "translation_fixed", "axis", "mirror"}):
+            if present := sorted(set(entry) & {"translation", "translation_fixed", "translation_spread", "axis",
+                                               "mirror"}):
                 raise InputError(where, f"the base takes no '{present[0]}': its translation and rotation are per scan")
             joints[node.name] = SkeletonJoint(node.name, None, node.kind, (0.0, 0.0, 0.0), True, None, None)
             continue
@@ -187,7 +190,8 @@ def load_skeleton(path: str | Path = SKELETON_TEMPLATE, markers: Mapping[str, st
         elif "axis" in entry:
             raise InputError(where, f"only axis joints take an axis (this one is '{node.kind}')")
         joints[node.name] = SkeletonJoint(node.name, node.parent, node.kind, translation,
-                                          fixed or node.kind == "end", axis, None)
+                                          fixed or node.kind == "end", axis, None,
+                                          translation_spread=_translation_spread(entry, node.kind, fixed, where))
 
     for entry, node in zip(doc["joints"], graph, strict=True):
         if "skin_follows" in entry:
@@ -220,12 +224,25 @@ def _mirror_joint(entry: dict, name: str, parent: str | None, kind: str, joints:
     if parent_image != source.parent:
         raise InputError(where, f"its parent '{parent}' is not the mirror image of '{target}''s parent "
                                 f"'{source.parent}'")
-    if present := sorted(set(entry) & {"translation", "translation_fixed", "axis", "skin_follows"}):
+    if present := sorted(set(entry) & {"translation", "translation_fixed", "translation_spread", "axis",
+                                       "skin_follows"}):
         raise InputError(where, f"a mirrored joint takes no '{present[0]}': it is derived from '{target}'")
     mirrored_by[target] = name
     axis = None if source.axis is None else _mirrored(source.axis, -1.0)
     return SkeletonJoint(name, parent, kind, _mirrored(source.translation, 1.0), source.translation_fixed, axis,
-                         target)
+                         target, translation_spread=source.translation_spread)
+
+
+def _translation_spread(entry: dict, kind: str, fixed: object, where: str) -> float | None:
+    if "translation_spread" not in entry:
+        return None
+    spread = entry["translation_spread"]
+    if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not 0.0 < spread < math.inf:
+        raise InputError(where, f"translation_spread must be a positive number of metres, got {spread!r}")
+    if fixed is True or kind == "end":
+        raise InputError(where, "translation_spread is for a solved translation (this one is fixed: "
+                                + ("an end joint's" if kind == "end" else "translation_fixed = true") + ")")
+    return float(spread)
 
 
 def _skin_follows(entry: dict, name: str, joints: dict[str, SkeletonJoint], src: str) -> tuple[str, ...]:

@@ -29,6 +29,10 @@ def test_template_parses_with_mirrors_and_locks(tmp_path):
     doc = _template()
     _joint(doc, "l_forearm")["skin_follows"] = ["l_shoulder"]
     assert load_skeleton(_write(tmp_path, doc)).joint("r_forearm").skin_follows == ("r_shoulder",)
+    # The elbow's twist sits within a millimetre of its hinge (the paper prefers a small translation between the two);
+    # its mirror has the same spread.
+    assert spec.joint("l_forearm").translation_spread == spec.joint("r_forearm").translation_spread == 0.001
+    assert spec.joint("l_elbow").translation_spread is None
     assert spec.joint("l_hand").translation_fixed and spec.joint("waist").translation_fixed
     assert not spec.joint("l_elbow").translation_fixed
     rotations = {j.name for j in spec.joints if j.kind in ("quaternion", "axis")}
@@ -80,6 +84,14 @@ def _joint(doc: dict, name: str) -> dict:
     (lambda d: _joint(d, "l_clavicle").update(skin_follows="waist"), "'l_clavicle': skin_follows.*list of joint"),
     (lambda d: _joint(d, "r_clavicle").update(skin_follows=["waist"]),
      "'r_clavicle'.*mirrored joint takes no 'skin_follows'"),
+    (lambda d: _joint(d, "abdomen").update(translation_spread=0), "'abdomen'.*translation_spread must be a positive"),
+    (lambda d: _joint(d, "abdomen").update(translation_spread="1mm"), "'abdomen'.*translation_spread must be a posi"),
+    (lambda d: _joint(d, "abdomen").update(translation_spread=float("inf")), "'abdomen'.*translation_spread must"),
+    (lambda d: _joint(d, "waist").update(translation_spread=0.01), "'waist'.*translation_spread.*translation_fixed"),
+    (lambda d: _joint(d, "l_hand").update(translation_spread=0.01), "'l_hand'.*translation_spread.*an end joint"),
+    (lambda d: _joint(d, "r_forearm").update(translation_spread=0.01),
+     "'r_forearm'.*mirrored joint takes no 'translation_spread'"),
+    (lambda d: _joint(d, "base").update(translation_spread=0.01), "'base'.*takes no 'translation_spread'"),
     (lambda d: d["locks"].update(arm=["waist", "belly"]), "locks.arm.*unknown joint 'belly'"),
     (lambda d: d["locks"].update(arm=["base"]), "locks.arm.*'base'.*cannot be locked"),
     (lambda d: d["locks"].update(arm=["l_hand"]), "locks.arm.*'l_hand' is an end joint"),

@@ -30,7 +30,8 @@ over the per-scan poses ``q``, the global kinematics ``k`` and the local marker 
    pulled it 8 mm off on exact rigid markers); what the markers leave centimetres uncertain (one arm
    scan; how the shoulder's offset splits between the clavicle and the shoulder) stays at the template
    scaled to the subject (:func:`_subject_scale`: a tall subject's undecided forearm as long as his
-   decided bones make it, not the template's);
+   decided bones make it, not the template's). A translation the template gives a ``translation_spread`` has a prior
+   of its own beside these rounds, never loosened (:func:`_spread_rows`: the elbow twist's axis on the bend's hinge);
 5. DOFs are scaled (the second trick): metres by 1 m and radians by pi, so all range over about
    [-1, 1], then by the number of transforms each moves (per-scan DOFs) or that number times the
    number of scans (global DOFs).
@@ -67,6 +68,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import scipy.optimize
 from numpy.typing import NDArray
+from scipy.linalg import null_space
 
 from pipeline.core import kinematics as kin
 from pipeline.core.kinematics import KinematicModel, Kinematics, Params, Poses
@@ -299,8 +301,8 @@ class _Problem:
     local_scale: float
     robust: str | None
     robust_scale: float
-    prior_centre: Array  # (K,) where the bone prior pulls (the template's global parameters at first)
-    prior_rows: Array  # (R, K) per metre: the bone prior's residual is prior_rows @ (glob - prior_centre)
+    prior_target: Array  # (R,) metres: the bone prior's residual is prior_rows @ glob - prior_target
+    prior_rows: Array  # (R, K) per metre (the template's global parameters are on target at first)
     scan_groups: tuple[NDArray[np.int64], ...]  # scans that see the same markers (a data set's)
     # (Q, 2) markers whose local positions mirror each other: residual sqrt(mirror_weight) (m_a - X m_b)
     mirror_pairs: NDArray[np.int64] = field(default_factory=NO_PAIRS.copy)
@@ -364,7 +366,7 @@ def _terms(problem: _Problem, params: Params, jacobian: bool) -> _Terms:
     bend = np.where(problem.active, 2.0 * z * curve / weight_all, 0.0)  # rho' > 0 for every loss
     if problem.solve_globals:
         gauge, gauge_jac = kin.gauge_residuals(problem.model, params.glob)
-        side = np.concatenate([gauge, problem.prior_rows @ (params.glob - problem.prior_centre)])
+        side = np.concatenate([gauge, problem.prior_rows @ params.glob - problem.prior_target])
         side_jac = np.vstack([gauge_jac, problem.prior_rows])
     else:
         side, side_jac = np.zeros(0), np.zeros((0, problem.model.global_size))
@@ -658,7 +660,7 @@ def _marker_curvature(problem: _Problem, params: Params) -> tuple[Array, float]:
     Every scan's pose and every free local marker is eliminated, so a direction the poses or the
     markers' local positions can absorb has no curvature: the markers do not decide it.
     """
-    data = replace(problem, prior_rows=np.zeros((0, problem.model.global_size)))
+    data = replace(problem, prior_rows=np.zeros((0, problem.model.global_size)), prior_target=np.zeros(0))
     terms = _terms(data, params, jacobian=True)
     normal = _normal_equations(data, terms)
     k_count = problem.model.global_size
@@ -671,9 +673,10 @@ def _marker_curvature(problem: _Problem, params: Params) -> tuple[Array, float]:
 
 
 def _prior_directions(problem: _Problem, params: Params, translation: NDArray[np.bool_], limit: float
-                      ) -> tuple[Array, NDArray[np.bool_]]:
-    """``(V (K, T), decided (T,))``: orthonormal combinations of the ``T`` bone translation DOFs (columns of
-    ``V``, unit in metres) and whether the markers pin each to within ``limit`` metres.
+                      ) -> tuple[Array, NDArray[np.bool_], float]:
+    """``(V (K, T), decided (T,), sigma)``: orthonormal combinations of the ``T`` bone translation DOFs (columns of
+    ``V``, unit in metres), whether the markers pin each to within ``limit`` metres, and the markers' RMS misfit per
+    coordinate (metres).
 
     The marker term's curvature (:func:`_marker_curvature`, poses and local markers eliminated) is reduced to
     the translations by eliminating the axes too (they have no prior), and split into its eigen-directions:
@@ -696,7 +699,25 @@ def _prior_directions(problem: _Problem, params: Params, translation: NDArray[np
         spread = np.where(curvature > 0.0, sigma / np.sqrt(np.where(curvature > 0.0, curvature, 1.0)), np.inf)
     basis = np.zeros((problem.model.global_size, len(t)))
     basis[t] = vectors
-    return basis, spread <= limit
+    return basis, spread <= limit, sigma
+
+
+def _spread_rows(spec: SkeletonSpec, model: KinematicModel) -> tuple[Array, Array]:
+    """``(D (R, K), spread (R,))``: unit rows over the globals, one per direction of a solved bone translation the
+    template gives a ``translation_spread`` (metres): all three of a joint's, or for an axis joint the two across its
+    default axis (along it the slide is the gauge's, :func:`pipeline.core.kinematics.gauge_residuals`)."""
+    rows, spreads = [], []
+    for j, joint in enumerate(spec.joints):
+        o = model.trans_offset[j]
+        if joint.translation_spread is None or joint.mirror is not None or o < 0:
+            continue
+        directions = np.eye(3) if joint.axis is None else null_space(np.asarray(joint.axis, dtype=np.float64)[None])
+        for d in directions.T:
+            row = np.zeros(model.global_size)
+            row[o:o + 3] = d
+            rows.append(row)
+            spreads.append(joint.translation_spread)
+    return np.array(rows).reshape(-1, model.global_size), np.array(spreads)
 
 
 def _subject_scale(template: Array, solved: Array, decided: NDArray[np.bool_]) -> float:
@@ -1144,7 +1165,9 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     translation moves more than ``prior_tolerance`` metres in a round: the template's lengths
     steer the first solve out of a far start, the markers decide the answer (0 rounds: the
     template's pull stays, 8 to 17 mm on the upper arm of the virtual subject); along the others the prior is
-    re-centred on the template scaled to the subject (the scale the decided combinations give).
+    re-centred on the template scaled to the subject (the scale the decided combinations give). In those rounds each
+    template ``translation_spread`` ``s`` (:func:`_spread_rows`) adds ``sigma / s`` times the translation's miss from
+    the template (``sigma`` the markers' RMS misfit per coordinate), never loosened: a standard error of ``s``.
     ``mirror_weight``: each of ``observations.mirror_pairs`` adds ``sqrt(mirror_weight) (m_a - diag(-1, 1, 1) m_b)`` to
     the objective (as many observations' worth), which puts the midline where the paint is symmetric (0: the pairs are
     ignored; docs/design.md). ``blended``: after all that, with the kinematics held, solve each marker's skin weights on
@@ -1238,7 +1261,7 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     is_translation = np.array([".translation." in label for label in model.global_labels], dtype=bool)
     problem = _Problem(model, marker_joint, observed, seen & in_ref[None], pose_free, np.zeros(m_count, dtype=bool),
                        True, pose_scale, np.where(is_translation, global_scale, 0.0), local_scale,
-                       None, 1.0, glob.copy(),
+                       None, 1.0, bone_prior * glob[is_translation],
                        np.diag(np.where(is_translation, bone_prior, 0.0))[is_translation],
                        tuple(np.flatnonzero(np.array(obs.datasets) == d) for d in dict.fromkeys(obs.datasets)),
                        _mirror_pairs(spec, obs), mirror_weight)
@@ -1266,9 +1289,10 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
     # round: as the loosened bones settle the misfit drops and more may qualify); along the others it stays
     # at the template scaled to the subject, at full weight.
     decided_before = -1
+    across, spreads = _spread_rows(spec, model)
     for k in range(prior_rounds if bone_prior > 0.0 and is_translation.any() else 0):
         before = params.glob.copy()
-        basis, decided = _prior_directions(problem, params, is_translation, PRIOR_SPREAD)
+        basis, decided, sigma = _prior_directions(problem, params, is_translation, PRIOR_SPREAD)
         if not decided.any():
             break
         weight = np.where(decided, bone_prior * max(prior_decay ** (k + 1), PRIOR_FLOOR), bone_prior)
@@ -1276,8 +1300,11 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         # scaled to the subject (the scale the decided combinations give).
         solved, template = basis.T @ before, basis.T @ glob
         target = np.where(decided, solved, _subject_scale(template, solved, decided) * template)
-        centre = np.where(is_translation, basis @ target, glob)
-        problem = replace(problem, prior_centre=centre, prior_rows=weight[:, None] * basis.T)
+        # The template's spreads are a prior of their own, at the weight that makes a standard error of ``spread``
+        # count as much as the markers' misfit: never loosened, centred on the template itself.
+        held = sigma / spreads
+        problem = replace(problem, prior_rows=np.vstack([weight[:, None] * basis.T, held[:, None] * across]),
+                          prior_target=np.concatenate([weight * target, held * (across @ glob)]))
         params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
         it2, ok2 = it2 + it3, ok2 and ok3
         moved = np.max(np.abs(np.where(is_translation, params.glob - before, 0.0)), initial=0.0)
