@@ -635,7 +635,7 @@ def test_virtual_session_skin_markers(spec, session, capsys):
 
 def test_virtual_session_twists_the_forearm_about_the_elbow(spec, session):
     """The virtual subject's forearm twists about its bone, through the elbow and the wrist. Rigid markers on skin that
-    takes a share of the twist put the solved axis off it (measured without the template's translation_spread: 16 mm
+    takes a share of the twist put the solved axis off it (measured without the template's translation_spread: 17 mm
     from the elbow's hinge, tilted 3.6 degrees, 17 mm from the true elbow centre); the spread's prior of 1 mm keeps the
     axis on the hinge, and it then runs through both true centres."""
     obs, centres = _session_observations(session, np.random.default_rng(0))
