@@ -139,8 +139,9 @@ def load_skeleton(path: str | Path = SKELETON_TEMPLATE, markers: Mapping[str, st
     joint an axis (non-zero) and no other joint one; a mirror names an earlier joint of the same
     kind whose parent is the mirror image of this joint's parent; nothing hangs below an ``end``;
     lock lists name joints with a rotation (or ``"*"``); ``skin_follows`` names joints (not ends) that are not
-    the joint itself, its parent or its children, and is not given for a mirrored joint. See :func:`check_markers`
-    for ``markers``.
+    the joint itself, its parent or its children, and is not given for a mirrored joint; ``translation_spread`` is a
+    positive number of metres on a solved translation (not the base's, an end's, a fixed one or a mirror's). See
+    :func:`check_markers` for ``markers``.
     """
     path = Path(path)
     graph = load_joint_graph(path)

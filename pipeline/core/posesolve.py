@@ -302,7 +302,7 @@ class _Problem:
     robust: str | None
     robust_scale: float
     prior_target: Array  # (R,) metres: the bone prior's residual is prior_rows @ glob - prior_target
-    prior_rows: Array  # (R, K) per metre (the template's global parameters are on target at first)
+    prior_rows: Array  # (R, K) per metre (at first the template's translations, each on its own, on target)
     scan_groups: tuple[NDArray[np.int64], ...]  # scans that see the same markers (a data set's)
     # (Q, 2) markers whose local positions mirror each other: residual sqrt(mirror_weight) (m_a - X m_b)
     mirror_pairs: NDArray[np.int64] = field(default_factory=NO_PAIRS.copy)
@@ -1302,9 +1302,9 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
         target = np.where(decided, solved, _subject_scale(template, solved, decided) * template)
         # The template's spreads are a prior of their own, at the weight that makes a standard error of ``spread``
         # count as much as the markers' misfit: never loosened, centred on the template itself.
-        held = sigma / spreads
-        problem = replace(problem, prior_rows=np.vstack([weight[:, None] * basis.T, held[:, None] * across]),
-                          prior_target=np.concatenate([weight * target, held * (across @ glob)]))
+        spread_weight = sigma / spreads
+        problem = replace(problem, prior_rows=np.vstack([weight[:, None] * basis.T, spread_weight[:, None] * across]),
+                          prior_target=np.concatenate([weight * target, spread_weight * (across @ glob)]))
         params, it3, ok3 = _minimise(method, problem, params, iterations_cap, deadline, ftol=1e-10)
         it2, ok2 = it2 + it3, ok2 and ok3
         moved = np.max(np.abs(np.where(is_translation, params.glob - before, 0.0)), initial=0.0)
