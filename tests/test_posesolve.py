@@ -633,14 +633,21 @@ def test_virtual_session_skin_markers(spec, session, capsys):
     assert elbow_error < 0.008
 
 
-def test_virtual_session_twists_the_forearm_about_the_elbow(spec, session):
+@pytest.fixture(scope="module")
+def held_solve(session) -> tuple[MarkerObservations, dict, object]:
+    """The virtual session's noisy true markers, their true joint centres, and their solve as the stage's rigid part
+    does it (Cauchy loss, rotations the markers do not need held at 3 mm)."""
+    obs, centres = _session_observations(session, np.random.default_rng(0))
+    checked = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
+    return obs, centres, solve(checked, obs, robust="cauchy", underdetermined="allow", hold_tolerance=0.003)
+
+
+def test_virtual_session_twists_the_forearm_about_the_elbow(held_solve):
     """The virtual subject's forearm twists about its bone, through the elbow and the wrist. Rigid markers on skin that
     takes a share of the twist put the solved axis off it (measured without the template's translation_spread: 17 mm
     from the elbow's hinge, tilted 3.6 degrees, 17 mm from the true elbow centre); the spread's prior of 1 mm keeps the
     axis on the hinge, and it then runs through both true centres."""
-    obs, centres = _session_observations(session, np.random.default_rng(0))
-    checked = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
-    result = solve(checked, obs, robust="cauchy", underdetermined="allow", hold_tolerance=0.003)
+    _, centres, result = held_solve
     joints, frame = result.joints, result.frames[0]
     twist = joints.index("l_forearm")
     hinge_offset = result.kinematics.bone_translations[twist]
@@ -663,19 +670,19 @@ TRUE_TURNS = {"l_clavicle": ("l_clavicle_elevation", "l_clavicle_protraction"),
               "l_elbow": ("l_elbow_bend",), "l_forearm": ("l_elbow_twist",), "l_wrist": ("l_wrist_flexion",)}
 
 
-def test_virtual_session_holds_what_the_subject_held_still(spec, session):
+def test_virtual_session_holds_what_the_subject_held_still(session, held_solve):
     """The skin markers of the virtual session, solved as the stage does (Cauchy loss, rotations the markers do not
     need held at 3 mm): every held rotation is one the virtual subject held still, the clavicle is held in every
     scan where it stayed still, and the shoulder width is closer to the truth than with every rotation free."""
-    obs, centres = _session_observations(session, np.random.default_rng(0))
+    obs, centres, result = held_solve
     poses = {s: p["pose"] for s, p in json.loads((session / "truth" / "truth.json").read_text())["scans"].items()}
     checked = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
+    free = solve(checked, obs, robust="cauchy", underdetermined="allow")
     width = {}
-    for hold in (None, 0.003):
-        result = solve(checked, obs, robust="cauchy", underdetermined="allow", hold_tolerance=hold)
-        frame = result.frames[0]
-        solved = np.linalg.norm(frame[result.joints.index("l_shoulder"), :3, 3]
-                                - frame[result.joints.index("r_shoulder"), :3, 3])
+    for hold, solved_with in ((None, free), (0.003, result)):
+        frame = solved_with.frames[0]
+        solved = np.linalg.norm(frame[solved_with.joints.index("l_shoulder"), :3, 3]
+                                - frame[solved_with.joints.index("r_shoulder"), :3, 3])
         true = centres["reference"]["upperarm01.L"] - centres["reference"]["upperarm01.R"]
         width[hold] = solved - np.linalg.norm(true)
     turned = [(s, j) for s, j in result.held if any(poses[s][k] != 0.0 for k in TRUE_TURNS[j])]
