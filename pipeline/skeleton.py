@@ -28,8 +28,9 @@ EVERY_DATASET = "all"
 """The lock entry that applies to every scan, whatever its data set."""
 
 _TOP_KEYS = {"format", "joints", "locks"}
-_JOINT_KEYS = {"name", "parent", "kind", "translation", "translation_fixed", "translation_spread", "axis", "mirror",
-               "skin_follows"}
+_BONE_KEYS = {"translation", "translation_fixed", "translation_spread", "axis"}
+"""The keys that describe a joint's own bone: neither the base (per-scan) nor a mirror (derived) takes them."""
+_JOINT_KEYS = {"name", "parent", "kind", "mirror", "skin_follows"} | _BONE_KEYS
 MIRROR_DIAGONAL = (-1.0, 1.0, 1.0)
 """The mirror through the sagittal plane, x -> -x, as a diagonal matrix."""
 SIDE_PREFIXES = ("L", "R")
@@ -166,8 +167,7 @@ def load_skeleton(path: str | Path = SKELETON_TEMPLATE, markers: Mapping[str, st
         if not isinstance(fixed, bool):
             raise InputError(where, f"translation_fixed must be true or false, got {fixed!r}")
         if i == 0:
-            if present := sorted(set(entry) & {"translation", "translation_fixed", "translation_spread", "axis",
-                                               "mirror"}):
+            if present := sorted(set(entry) & (_BONE_KEYS | {"mirror"})):
                 raise InputError(where, f"the base takes no '{present[0]}': its translation and rotation are per scan")
             joints[node.name] = SkeletonJoint(node.name, None, node.kind, (0.0, 0.0, 0.0), True, None, None)
             continue
@@ -225,8 +225,7 @@ def _mirror_joint(entry: dict, name: str, parent: str | None, kind: str, joints:
     if parent_image != source.parent:
         raise InputError(where, f"its parent '{parent}' is not the mirror image of '{target}''s parent "
                                 f"'{source.parent}'")
-    if present := sorted(set(entry) & {"translation", "translation_fixed", "translation_spread", "axis",
-                                       "skin_follows"}):
+    if present := sorted(set(entry) & (_BONE_KEYS | {"skin_follows"})):
         raise InputError(where, f"a mirrored joint takes no '{present[0]}': it is derived from '{target}'")
     mirrored_by[target] = name
     axis = None if source.axis is None else _mirrored(source.axis, -1.0)
@@ -234,13 +233,13 @@ def _mirror_joint(entry: dict, name: str, parent: str | None, kind: str, joints:
                          target, translation_spread=source.translation_spread)
 
 
-def _translation_spread(entry: dict, kind: str, fixed: object, where: str) -> float | None:
+def _translation_spread(entry: dict, kind: str, fixed: bool, where: str) -> float | None:
     if "translation_spread" not in entry:
         return None
     spread = entry["translation_spread"]
     if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not 0.0 < spread < math.inf:
         raise InputError(where, f"translation_spread must be a positive number of metres, got {spread!r}")
-    if fixed is True or kind == "end":
+    if fixed or kind == "end":
         raise InputError(where, "translation_spread is for a solved translation (this one is fixed: "
                                 + ("an end joint's" if kind == "end" else "translation_fixed = true") + ")")
     return float(spread)

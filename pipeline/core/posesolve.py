@@ -1259,10 +1259,10 @@ def solve(spec: SkeletonSpec, observations: MarkerObservations, method: str = "l
 
     # Step 3: m locked, then m free.
     is_translation = np.array([".translation." in label for label in model.global_labels], dtype=bool)
+    template_rows = np.diag(np.where(is_translation, bone_prior, 0.0))[is_translation]
     problem = _Problem(model, marker_joint, observed, seen & in_ref[None], pose_free, np.zeros(m_count, dtype=bool),
                        True, pose_scale, np.where(is_translation, global_scale, 0.0), local_scale,
-                       None, 1.0, bone_prior * glob[is_translation],
-                       np.diag(np.where(is_translation, bone_prior, 0.0))[is_translation],
+                       None, 1.0, template_rows @ glob, template_rows,
                        tuple(np.flatnonzero(np.array(obs.datasets) == d) for d in dict.fromkeys(obs.datasets)),
                        _mirror_pairs(spec, obs), mirror_weight)
     # The first solve only has to bring the poses near the valley; its slow tail (a flat valley
