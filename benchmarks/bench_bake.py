@@ -1,7 +1,7 @@
 """Bake throughput: the quick asset's take baked to chunked USD caches, serial against a local Dask cluster.
 
 For the quick asset composed at level 5 and again at level 4 (the same session, the template's atlas at level 4),
-the session's 120-frame BVH take is baked with :func:`pipeline.bake.bake` in chunks of 30 frames (all of it: the
+the session's 120-frame BVH take is baked with :func:`pipeline.stages.bake.bake` in chunks of 30 frames (all of it: the
 retarget, ``PosableBody.evaluate_many`` per frame, normals, the skeleton animation, writing the ``.usdc`` chunks,
 ``UsdUtils.StitchClips`` and the shot):
 
@@ -62,7 +62,7 @@ def _chunk_bytes(folder: Path) -> dict[str, bytes]:
 
 
 def _timed_bake(asset: Path, motion: Path, executor=None) -> tuple[float, object]:
-    from pipeline.bake import BakeOptions, bake
+    from pipeline.stages.bake import BakeOptions, bake
 
     shutil.rmtree(asset / "anim" / TAKE, ignore_errors=True)
     started = time.perf_counter()
@@ -76,9 +76,9 @@ def _usdskel(asset: Path, motion: Path, level: int, folder: Path, normals: bool 
     from pxr import Gf, UsdSkel
 
     from benchmarks.bench_posespace import _usdskel_stage
-    from pipeline.body import PosableBody
-    from pipeline.motion import load_motion, load_rig
-    from pipeline.retarget import MOCAP_RETARGET
+    from pipeline.body.model import PosableBody
+    from pipeline.motion.retarget import MOCAP_RETARGET
+    from pipeline.motion.takes import load_motion, load_rig
 
     body = PosableBody.load(asset, level=level)
     poses = load_motion(motion, load_rig(asset / "rig" / "skeleton.usda"), MOCAP_RETARGET).poses
@@ -114,8 +114,8 @@ def _peak_memory(asset: Path, motion: Path) -> float:
 
 
 def run(work: Path) -> dict:
-    from pipeline import bake as bake_module
     from pipeline.executor import DaskExecutor
+    from pipeline.stages import bake as bake_module
 
     work = Path(work)
     assets = quick_assets(work)

@@ -69,7 +69,7 @@ _FLOOR = _PEAK + """
 import json
 import numpy, scipy.optimize, scipy.sparse, OpenImageIO, numba
 from pxr import Usd, UsdGeom, UsdSkel
-import pipeline.bake, pipeline.body, pipeline.build, pipeline.cli
+import pipeline.stages.bake, pipeline.body.model, pipeline.build, pipeline.cli
 from pipeline.stages import ingest, markers, solve, template, displace, compose
 print(json.dumps({"peak_mib": peak_mib()}))
 """
@@ -106,8 +106,8 @@ def run(work: Path | None = None, preset: str = "quick") -> dict:
     built["peak_mib"] = max(built["peak_after_mib"].values())
     baked = _child(_BAKE, "bake", str(asset), str(session / "motion" / f"{TAKE}.bvh"), "--take", "memory")
     from pipeline.asset import AssetLayout
-    from pipeline.bake import asset_settings
     from pipeline.formats.bvh import read_bvh
+    from pipeline.stages.bake import asset_settings
 
     settings = asset_settings(AssetLayout(asset.resolve()))
     frames = read_bvh(session / "motion" / f"{TAKE}.bvh").frame_count

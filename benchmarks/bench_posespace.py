@@ -59,7 +59,7 @@ def find_asset(work: Path) -> Path:
 
 def _poses(body, count: int):
     """``count`` poses between pairs of examples (arm, shoulder and torso motions), as a take would sweep."""
-    from pipeline.body import interpolate_poses, stack_poses
+    from pipeline.body.poses import interpolate_poses, stack_poses
 
     rng = np.random.default_rng(0)
     scans = [s for s in body.examples if s not in body.dropped]
@@ -155,7 +155,9 @@ def measure(asset: Path, seconds: float = 2.0) -> dict:
     """The figures, measured in this process (meant to run on one CPU: see :func:`run`)."""
     from pxr import Gf, UsdSkel, Work
 
-    from pipeline.body import PosableBody, read_body_data, stack_poses
+    from pipeline.body.data import read_body_data
+    from pipeline.body.model import PosableBody
+    from pipeline.body.poses import stack_poses
 
     Work.SetConcurrencyLimit(1)
     out: dict = {"level": LEVEL, "poses": POSES, "batch": BATCH, "engine": "numba", "compile_excluded": True,

@@ -28,7 +28,7 @@ import numpy as np
 
 from pipeline.core.posesolve import MarkerObservations, SolveResult, solve
 from pipeline.session import load_markerset
-from pipeline.skeleton import load_skeleton
+from pipeline.specs.skeleton import load_skeleton
 from pipeline.stages.solve import SolveConfig
 
 

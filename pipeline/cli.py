@@ -49,28 +49,28 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from pipeline.pictures import render_request
+    from pipeline.pictures.scans import render_request
 
     if args.take:
-        from pipeline.bake import parse_frames
         from pipeline.formats.images import write_png
-        from pipeline.take_pictures import take_contact_sheet
+        from pipeline.pictures.take import take_contact_sheet
+        from pipeline.stages.bake import parse_frames
 
         frames = None
         if args.frames:
             a, b = parse_frames(args.frames)
             frames = list(range(a, b + 1)) if b - a + 1 <= args.count else None
             if frames is None:
-                from pipeline.take_pictures import pick_frames
+                from pipeline.pictures.take import pick_frames
 
                 frames = pick_frames(a, b, args.count)
         write_png(Path(args.out), take_contact_sheet(Path(args.source), args.take, frames, args.count))
         console.print(f"wrote {args.out}")
         return 0
     if args.cage:
-        from pipeline.cage_pictures import cage_picture
         from pipeline.errors import InputError
         from pipeline.formats.images import write_png
+        from pipeline.pictures.cage import cage_picture
 
         if not args.scan:
             raise InputError("--cage", "name the scan to draw the cage over with --scan NAME")
@@ -296,8 +296,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_bake(args: argparse.Namespace) -> int:
-    from pipeline.bake import BakeOptions, bake, parse_frames
     from pipeline.executor import close_executor
+    from pipeline.stages.bake import BakeOptions, bake, parse_frames
 
     if args.chunk is not None and args.chunk < 1:
         raise InputError("--chunk", f"expected at least 1 frame per chunk, got {args.chunk}")
@@ -332,7 +332,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     import json
 
-    from pipeline.report import write_report
+    from pipeline.pictures.report import write_report
 
     metrics = None
     if args.metrics:

@@ -17,20 +17,20 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.asset import open_asset, write_text_atomically
-from pipeline.bake import BakeOptions, bake
-from pipeline.body_pictures import body_pictures
 from pipeline.build import build
-from pipeline.cage_pictures import cage_picture
-from pipeline.displacement_pictures import displacement_pictures
 from pipeline.evaluate import evaluate, metrics_table
 from pipeline.executor import make_executor
 from pipeline.formats.images import write_png
-from pipeline.pictures import session_pictures
-from pipeline.report import write_report
+from pipeline.pictures.body import body_pictures
+from pipeline.pictures.cage import cage_picture
+from pipeline.pictures.displacement import displacement_pictures
+from pipeline.pictures.report import write_report
+from pipeline.pictures.scans import session_pictures
+from pipeline.pictures.take import take_contact_sheet
 from pipeline.session import load_session
+from pipeline.stages.bake import BakeOptions, bake
 from pipeline.synth.motion import TAKE
 from pipeline.synth.session import synthesize
-from pipeline.take_pictures import take_contact_sheet
 
 TAKE_MARKERS = f"{TAKE}_trc"
 """The same take baked from its marker trajectories (IK) instead of its BVH joint angles."""

@@ -20,8 +20,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from pipeline.errors import InputError
 from pipeline.formats.files import read_input_text
-from pipeline.poses import DATASETS, validated_pose
-from pipeline.templates import SKELETON_TEMPLATE, load_joint_graph, read_toml
+from pipeline.specs.poses import DATASETS, validated_pose
+from pipeline.specs.templates import SKELETON_TEMPLATE, load_joint_graph, read_toml
 
 SESSION_FILE = "session.toml"
 SESSION_FORMAT = 1

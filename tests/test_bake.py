@@ -1,4 +1,4 @@
-"""posable bake: chunked USD caches, value clips and the shot (pipeline.bake, pipeline.usd.clips), Dask.
+"""posable bake: chunked USD caches, value clips and the shot (pipeline.stages.bake, pipeline.usd.clips), Dask.
 
 The fixture is a small real asset: a quick virtual session with three example scans, built through compose with
 the displacement atlas at level 3 (6,352 surface points), and the session's BVH take (120 frames at 30 fps)."""
@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.bake import BakeOptions, bake, make_plan, take_lock
 from pipeline.cli import main
+from pipeline.stages.bake import BakeOptions, bake, make_plan, take_lock
 
 REPO = Path(__file__).resolve().parents[1]
 SCANS = ("arm_05", "shoulder_03", "torso_04")
@@ -51,15 +51,15 @@ def bvh(session: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def body(asset: Path):
-    from pipeline.body import PosableBody
+    from pipeline.body.model import PosableBody
 
     return PosableBody.load(asset, method="knn", k=8)
 
 
 @pytest.fixture(scope="module")
 def poses(asset: Path, bvh: Path):
-    from pipeline.motion import load_motion, load_rig
-    from pipeline.retarget import MOCAP_RETARGET
+    from pipeline.motion.retarget import MOCAP_RETARGET
+    from pipeline.motion.takes import load_motion, load_rig
 
     return load_motion(bvh, load_rig(asset / "rig" / "skeleton.usda"), MOCAP_RETARGET).poses
 
@@ -111,8 +111,8 @@ def _points(stage, t: float) -> np.ndarray:
 
 
 def test_frame_ranges_and_cover() -> None:
-    from pipeline.bake import chunk_ranges, cover, format_ranges, parse_frames
     from pipeline.errors import InputError
+    from pipeline.stages.bake import chunk_ranges, cover, format_ranges, parse_frames
 
     assert parse_frames("1001-1100") == (1001, 1100) and parse_frames("7") == (7, 7)
     for bad in ("10-2", "a-b", "1-", ""):
@@ -243,7 +243,7 @@ def test_a_bake_killed_mid_write_leaves_no_chunk_and_resumes_to_the_same_bytes(a
     # The child bakes 1-30, then SIGKILLs itself halfway through writing 31-60's temporary file.
     code = textwrap.dedent("""
         import os, signal, sys
-        import pipeline.bake as bake
+        import pipeline.stages.bake as bake
         from pipeline.asset import atomic_path
         original, calls = bake.save_stage_atomically, []
         def dying(layer, path, provenance):
@@ -305,7 +305,7 @@ def test_a_second_bake_of_a_take_is_refused_or_waits(asset, bvh) -> None:
     assert (folder / "shot.usda").is_file() and time.perf_counter() - started > 2.0
 
     # Farm tasks of one take run side by side; the same chunk twice does not.
-    from pipeline.bake import chunk_lock
+    from pipeline.stages.bake import chunk_lock
 
     with take_lock(folder, "busy", exclusive=False), chunk_lock(folder, "busy", 1, 10):
         other = subprocess.run([*cmd, "--frames", "11-20"], cwd=REPO, capture_output=True, text=True)
@@ -391,7 +391,7 @@ def _die_once(task):
     own worker process, as a machine lost mid-chunk."""
     import signal as signals
 
-    from pipeline.bake import bake_chunk
+    from pipeline.stages.bake import bake_chunk
 
     marker = task.path.parent / "died-once"
     try:  # created exclusively: when two workers start at once, exactly one of them dies

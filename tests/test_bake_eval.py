@@ -56,12 +56,12 @@ def test_without_a_baked_take_the_section_says_why(asset, session) -> None:
 
 
 def test_the_section_measures_the_shot_as_the_body_at_the_solved_poses(asset, session, small_session) -> None:
-    from pipeline.body import PosableBody
+    from pipeline.body.model import PosableBody
     from pipeline.core.kinematics import Poses
     from pipeline.evaluate.interpolation import TrueSurface, distance_stats, sample_regions
     from pipeline.evaluate.truth import motion_truth, subject_truth
-    from pipeline.motion import load_motion, load_rig
-    from pipeline.retarget import MOCAP_RETARGET
+    from pipeline.motion.retarget import MOCAP_RETARGET
+    from pipeline.motion.takes import load_motion, load_rig
 
     bvh = small_session / "motion" / f"{TAKE}.bvh"
     a, b = FRAMES

@@ -1,4 +1,4 @@
-"""The posable body (pipeline.body): the fast evaluator against a direct eq. 1-2, pose weights (§5.1), mirroring
+"""The posable body (pipeline.body.model): the fast evaluator against a direct eq. 1-2, pose weights (§5.1), mirroring
 (§5.2), editing (Fig. 8), and reading an asset's layers. A small synthetic asset is built from the real skeleton
 and cage templates at atlas level 2 (1,570 samples), with smooth made-up displacements."""
 
@@ -7,25 +7,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.body import (
-    BodyData,
-    Example,
-    PatchSurface,
-    PosableBody,
-    edit_rig,
-    interpolate_poses,
-    mirror_pose,
-    read_body_data,
-    stack_poses,
-)
-from pipeline.cage import bind_rings, load_cage
+from pipeline.body.data import BodyData, Example, read_body_data
+from pipeline.body.edits import edit_rig
+from pipeline.body.model import PosableBody
+from pipeline.body.poses import interpolate_poses, mirror_pose, stack_poses
 from pipeline.core import posespace as ps
 from pipeline.core.cage import posed_cage
 from pipeline.core.kinematics import Kinematics, Poses
 from pipeline.core.kinematics import frames as kinematic_frames
+from pipeline.core.patchsurface import PatchSurface
 from pipeline.core.rotations import quat_from_axis_angle
 from pipeline.core.subdivision import Subdivision
-from pipeline.skeleton import load_skeleton
+from pipeline.specs.cage import bind_rings, load_cage
+from pipeline.specs.skeleton import load_skeleton
 
 ATLAS_LEVEL = 2
 MIRROR = np.array([-1.0, 1.0, 1.0])
@@ -579,7 +573,7 @@ def test_body_pictures_are_written(tmp_path, data):
     """The pictures of a (tiny) asset: readable PNGs of the expected sizes (the error picture needs a truth)."""
     import OpenImageIO as oiio
 
-    from pipeline.body_pictures import body_pictures
+    from pipeline.pictures.body import body_pictures
 
     write_asset(tmp_path / "asset", data)
     written = body_pictures(tmp_path / "asset", tmp_path / "pictures", None)

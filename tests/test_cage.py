@@ -11,7 +11,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.cage import CAGE_TEMPLATE, boundary_edges, load_cage, mirror_joint
 from pipeline.core.cage import (
     face_mirror_map,
     mirror_sample_map,
@@ -24,6 +23,7 @@ from pipeline.core.cage import (
 from pipeline.core.rotations import matrix_to_quat, quat_from_axis_angle, quat_slerp, quat_to_matrix
 from pipeline.core.subdivision import Subdivision
 from pipeline.errors import InputError
+from pipeline.specs.cage import CAGE_TEMPLATE, boundary_edges, load_cage, mirror_joint
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 # Two bent-elbow arm scans and a twisted one: with arm_11 alone (bent and twisted 130 degrees) the elbow's axis is
@@ -455,8 +455,8 @@ def test_template_stage_skips_when_current(built):
 
 
 def test_cage_picture(built, tmp_path):
-    from pipeline.cage_pictures import DATASET_COLOURS, NET_COLOUR, cage_picture
     from pipeline.formats.images import write_png
+    from pipeline.pictures.cage import DATASET_COLOURS, NET_COLOUR, cage_picture
 
     image = cage_picture(built / "asset", "arm_11", "front", width=480)
     assert image.shape == (180, 480, 3) and image.dtype == np.uint8

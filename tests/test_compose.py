@@ -47,7 +47,7 @@ def _render_points(stage) -> np.ndarray:
 
 
 def test_every_variant_is_the_body_evaluated_at_its_pose(asset: Path) -> None:
-    from pipeline.body import PosableBody
+    from pipeline.body.model import PosableBody
     from pipeline.stages.compose import poses_to_bake
 
     stage = _open(asset / "asset.usda")
@@ -155,7 +155,7 @@ def test_usdz_package_keeps_the_variants(asset: Path, tmp_path: Path) -> None:
 
 
 def test_an_edited_body_is_an_asset_of_its_own(asset: Path) -> None:
-    from pipeline.body import PosableBody
+    from pipeline.body.model import PosableBody
     from pipeline.usd.skeleton import read_skeleton
     from pipeline.usd.validation import validate_asset
 

@@ -124,8 +124,8 @@ def test_a_bake_and_a_compose_exclude_each_other(built, tmp_path) -> None:
     _busy_line(err, asset, bake, "posable bake")
     code, err = _finish(bake)
     assert code == 0, err
-    from pipeline.bake import BakeOptions
-    from pipeline.bake import bake as run_bake
+    from pipeline.stages.bake import BakeOptions
+    from pipeline.stages.bake import bake as run_bake
 
     again = run_bake(asset, motion, BakeOptions("t", chunk=20))  # every chunk and the stitch still current
     assert {c.status for c in again.chunks} == {"skipped"} and again.stitched.status == "skipped"

@@ -166,7 +166,7 @@ def test_evaluation_section_against_truth(built):
 def test_pictures_are_written_with_their_sizes(built, tmp_path):
     import OpenImageIO as oiio
 
-    from pipeline.displacement_pictures import displacement_pictures
+    from pipeline.pictures.displacement import displacement_pictures
 
     _, layout, _, _ = built
     paths = displacement_pictures(layout.root, tmp_path, "arm_05", width=160)
@@ -191,7 +191,8 @@ def test_picture_colours_on_a_known_field(built, tmp_path):
     import shutil
 
     from pipeline.asset import AssetLayout
-    from pipeline.displacement_pictures import (
+    from pipeline.formats.exr import AtlasMeta, read_atlas, write_atlas
+    from pipeline.pictures.displacement import (
         NEGATIVE,
         POSITIVE,
         ZERO,
@@ -199,8 +200,7 @@ def test_picture_colours_on_a_known_field(built, tmp_path):
         displacement_colours,
         displacement_panels,
     )
-    from pipeline.formats.exr import AtlasMeta, read_atlas, write_atlas
-    from pipeline.render import BACKGROUND
+    from pipeline.pictures.render import BACKGROUND
 
     _, layout, _, _ = built
     np.testing.assert_array_equal(displacement_colours(np.array([0.0, -0.01, 0.01, 0.5]), 0.01),

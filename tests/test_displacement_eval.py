@@ -96,7 +96,7 @@ def test_parts_name_the_rings_and_share_the_filled_error(case) -> None:
 
 
 def test_examples_with_undetermined_poses_are_pooled_apart() -> None:
-    from pipeline.body import undetermined_examples
+    from pipeline.body.model import undetermined_examples
 
     good = (np.full(10, 0.001), np.arange(10) < 5)  # 1 mm everywhere, half filled
     guessed = (np.full(10, 0.1), np.arange(10) < 5)  # 100 mm: its arm was posed from two markers

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.core import kinematics as kin
 from pipeline.core.rotations import matrix_to_quat, quat_from_axis_angle, quat_to_matrix
-from pipeline.skeleton import load_skeleton
+from pipeline.specs.skeleton import load_skeleton
 
 H = 1e-6  # central differences: truncation ~h^2, rounding ~1e-16/h, both far below 1e-6 relative
 

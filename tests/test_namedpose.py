@@ -8,7 +8,7 @@ import pytest
 from pipeline.core.kinematics import Kinematics, frames
 from pipeline.core.namedpose import skeleton_poses
 from pipeline.errors import InputError
-from pipeline.skeleton import load_skeleton
+from pipeline.specs.skeleton import load_skeleton
 from pipeline.synth.posing import mirrored_pose
 
 SPEC = load_skeleton()

@@ -472,7 +472,7 @@ def test_read_labels(tmp, data):
 
 
 def _template(name: str) -> dict:
-    from pipeline.templates import UPPER_BODY_DIR
+    from pipeline.specs.templates import UPPER_BODY_DIR
 
     return tomllib.loads((UPPER_BODY_DIR / name).read_text())
 
@@ -480,8 +480,8 @@ def _template(name: str) -> dict:
 @fuzz(400)
 @given(_toml(_template("skeleton.toml")))
 def test_load_joint_graph_and_skeleton(tmp, data):
-    from pipeline.skeleton import load_skeleton
-    from pipeline.templates import load_joint_graph
+    from pipeline.specs.skeleton import load_skeleton
+    from pipeline.specs.templates import load_joint_graph
 
     path = _file(tmp, "skeleton.toml", data)
     check(lambda: load_joint_graph(path), path)
@@ -491,7 +491,7 @@ def test_load_joint_graph_and_skeleton(tmp, data):
 @fuzz(500)
 @given(_toml(_template("retarget_mocap.toml")))
 def test_load_retarget(tmp, data):
-    from pipeline.retarget import load_retarget
+    from pipeline.motion.retarget import load_retarget
 
     path = _file(tmp, "retarget.toml", data)
     check(lambda: load_retarget(path), path)
@@ -518,9 +518,9 @@ def test_seeds_are_valid(tmp, session_dir):
     from pipeline.formats.meshes import read_scan_mesh
     from pipeline.formats.ply import read_ply
     from pipeline.formats.trc import read_trc
-    from pipeline.retarget import load_retarget
-    from pipeline.skeleton import load_skeleton
-    from pipeline.templates import UPPER_BODY_DIR
+    from pipeline.motion.retarget import load_retarget
+    from pipeline.specs.skeleton import load_skeleton
+    from pipeline.specs.templates import UPPER_BODY_DIR
 
     assert read_ply(_file(tmp, "a.ply", PLY_BINARY))[2] is not None
     assert read_ply(_file(tmp, "b.ply", PLY_ASCII))[1].shape == (3, 3)

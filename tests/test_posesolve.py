@@ -16,7 +16,7 @@ from pipeline.core import kinematics as kin
 from pipeline.core.posesolve import LocalMarkers, MarkerObservations, solve, solve_pose
 from pipeline.core.rotations import quat_from_axis_angle, quat_to_matrix
 from pipeline.errors import InputError
-from pipeline.skeleton import load_skeleton
+from pipeline.specs.skeleton import load_skeleton
 from pipeline.synth.session import synthesize
 
 RIGHT_ARM = ("r_clavicle", "r_shoulder", "r_elbow", "r_forearm", "r_wrist")
@@ -495,7 +495,7 @@ def test_solve_pose_with_fixed_kinematics(spec, exact, exact_solution):
 def test_mirrored_twins_move_as_the_mirror_image(spec, exact, exact_solution):
     """A twin at the mirrored pose is the mirror image of its marker at the pose; IK with the twins seen finds
     the unscanned right arm, which the scanned side's markers alone leave where it was."""
-    from pipeline.body import mirror_pose
+    from pipeline.body.poses import mirror_pose
     from pipeline.core.posesolve import LocalMarkers, with_mirrored_twins
 
     local = exact_solution.local_markers

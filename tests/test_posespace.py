@@ -32,7 +32,7 @@ from pipeline.core.rotations import (
     quat_to_matrix,
 )
 from pipeline.core.subdivision import Subdivision
-from pipeline.skeleton import load_skeleton
+from pipeline.specs.skeleton import load_skeleton
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 

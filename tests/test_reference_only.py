@@ -28,7 +28,7 @@ def test_builds_and_validates(reference_only):
 
 
 def test_every_pose_carries_the_reference_displacement(reference_only):
-    from pipeline.body import PosableBody
+    from pipeline.body.model import PosableBody
     from pipeline.formats.exr import read_atlas
 
     asset, _ = reference_only

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from pipeline.formats.images import contact_sheet, write_png
-from pipeline.render import (
+from pipeline.pictures.render import (
     BACKGROUND,
     VIEWS,
     depth_image,

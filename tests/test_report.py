@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.report import write_report
+from pipeline.pictures.report import write_report
 
 pytestmark = pytest.mark.slow  # one asset built through compose, measured and drawn (about 3 minutes on 2 cores)
 

@@ -29,8 +29,7 @@ from pipeline.core.rotations import great_arc_distance, matrix_to_quat, quat_fro
 from pipeline.errors import InputError
 from pipeline.formats.arrays import read_npz
 from pipeline.formats.bvh import Bvh, euler_angles, read_bvh
-from pipeline.poses import POSE_PARAMETERS
-from pipeline.retarget import (
+from pipeline.motion.retarget import (
     MOCAP_RETARGET,
     chain_angles,
     load_retarget,
@@ -39,6 +38,7 @@ from pipeline.retarget import (
     to_source,
     twist_angle,
 )
+from pipeline.specs.poses import POSE_PARAMETERS
 from pipeline.synth.motion import FRAME_COUNT, TAKE, mocap_hierarchy, take_poses
 
 SCANS = ("arm_02", "arm_03", "arm_04", "arm_05", "arm_06", "arm_07", "arm_08", "shoulder_02", "shoulder_08",
@@ -87,7 +87,7 @@ def session(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def rig(session):
     from pipeline.build import build
-    from pipeline.motion import load_rig
+    from pipeline.motion.takes import load_rig
 
     asset = session.parent / "asset"
     build(session, asset, stages=("ingest", "markers", "solve"))
@@ -96,7 +96,7 @@ def rig(session):
 
 @pytest.fixture(scope="module")
 def trc_motion(session, rig):
-    from pipeline.motion import load_motion
+    from pipeline.motion.takes import load_motion
 
     return load_motion(session / "motion" / f"{TAKE}.trc", rig)
 
@@ -225,7 +225,7 @@ def test_map_file_errors(tmp_path, edit, message):
 
 
 def test_a_bvh_needs_a_map_and_unknown_suffixes_are_refused(tmp_path):
-    from pipeline.motion import load_motion
+    from pipeline.motion.takes import load_motion
 
     (tmp_path / "take.bvh").write_text("HIERARCHY\n")
     with pytest.raises(InputError, match="needs a retarget map"):
@@ -307,7 +307,7 @@ def test_trc_solved_by_ik_recovers_the_true_poses(session, rig, trc_motion):
 
 
 def test_bvh_on_the_solved_rig_moves_like_the_markers(session, rig, trc_motion):
-    from pipeline.motion import load_motion
+    from pipeline.motion.takes import load_motion
 
     bvh = load_motion(session / "motion" / f"{TAKE}.bvh", rig, MOCAP_RETARGET)
     trc = trc_motion

@@ -13,7 +13,7 @@ import trimesh
 
 from pipeline.errors import InputError
 from pipeline.session import load_markerset, load_session, read_labels
-from pipeline.templates import load_joint_graph
+from pipeline.specs.templates import load_joint_graph
 
 MARKERSET = {
     "format": 1,

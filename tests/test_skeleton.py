@@ -9,8 +9,8 @@ import pytest
 import tomli_w
 
 from pipeline.errors import InputError
-from pipeline.skeleton import check_markers, load_skeleton
-from pipeline.templates import SKELETON_TEMPLATE, load_joint_graph
+from pipeline.specs.skeleton import check_markers, load_skeleton
+from pipeline.specs.templates import SKELETON_TEMPLATE, load_joint_graph
 
 MIRROR = np.diag([-1.0, 1.0, 1.0])
 

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from pipeline.core import rotations as rot
 from pipeline.core.skinning import dual_quaternion, linear_blend
 from pipeline.errors import InputError
-from pipeline.poses import POSE_PARAMETERS
+from pipeline.specs.poses import POSE_PARAMETERS
 from pipeline.synth import posing
 from pipeline.synth.subject import (
     ASSET,

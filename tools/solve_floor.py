@@ -39,7 +39,7 @@ from pipeline.core.posesolve import MarkerObservations, solve
 from pipeline.core.rotations import matrix_to_quat
 from pipeline.core.skinning import dual_quaternion
 from pipeline.evaluate.solve import BONES, TRUE_CENTRES
-from pipeline.skeleton import load_skeleton
+from pipeline.specs.skeleton import load_skeleton
 from pipeline.synth import posing
 from pipeline.synth.subject import load_subject
 

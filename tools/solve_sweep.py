@@ -56,7 +56,7 @@ def measured(folder: Path, robust: str | None, scale: float | None, hold: float 
     from pipeline.evaluate.solve import bone_errors
     from pipeline.evaluate.truth import scan_truth, truth_index
     from pipeline.session import load_session
-    from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
+    from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
     from pipeline.stages.solve import read_observations
 
     session = load_session(folder / "session")

@@ -47,7 +47,7 @@ from pipeline.core.dualquat import PointBlend, blend_points, blended_points
 from pipeline.core.rotations import cross3, matrix_to_quat, quat_to_matrix
 
 if TYPE_CHECKING:
-    from pipeline.skeleton import SkeletonSpec
+    from pipeline.specs.skeleton import SkeletonSpec
 
 Array = NDArray[np.float64]
 MIRROR = np.diag([-1.0, 1.0, 1.0])

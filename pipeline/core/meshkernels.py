@@ -1,7 +1,8 @@
-"""Compiled kernels of the bake's per-frame mesh work (:func:`pipeline.bake.evaluate_chunk`), pure functions on arrays.
+"""Compiled kernels of the bake's per-frame mesh work (:func:`pipeline.stages.bake.evaluate_chunk`), pure
+functions on arrays.
 
 :func:`bake_frame` turns one frame of the posable body's render surface (float64 points, as
-:meth:`pipeline.body.PosableBody.evaluate_many` gives them) into what a chunk stores: the points rounded to
+:meth:`pipeline.body.model.PosableBody.evaluate_many` gives them) into what a chunk stores: the points rounded to
 float32, their area-weighted unit vertex normals (a quad's area vector is the cross product of its diagonals, as
 :func:`pipeline.core.meshnormals.vertex_normals`) rounded to float32, and the frame's extent, in two passes over
 the mesh and no temporary array but one ``(N, 3)`` accumulator.

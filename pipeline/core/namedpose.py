@@ -1,6 +1,6 @@
 """Poses people write (the joint angles of Table 1, degrees) as poses of the solved skeleton.
 
-``session.toml``'s ``[poses.<name>]`` tables and the virtual subject use the vocabulary of :mod:`pipeline.poses`:
+``session.toml``'s ``[poses.<name>]`` tables and the virtual subject use the vocabulary of :mod:`pipeline.specs.poses`:
 each angle is a rotation about an axis fixed in the parent segment's neutral frame, through the joint
 (docs/virtual-session.md). On the solved skeleton the neutral pose is the reference scan, whose rotations the
 solve locks at zero, so every joint frame is world-aligned there and a rotation "about an axis of the parent's
@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from pipeline.core.kinematics import Kinematics, Poses, frames
 from pipeline.core.rotations import matrix_to_quat, quat_from_axis_angle, quat_to_matrix
-from pipeline.poses import validated_pose
+from pipeline.specs.poses import validated_pose
 
 Array = NDArray[np.float64]
 

@@ -75,7 +75,7 @@ from pipeline.core.kinematics import KinematicModel, Kinematics, Params, Poses
 from pipeline.errors import InputError
 
 if TYPE_CHECKING:
-    from pipeline.skeleton import SkeletonSpec
+    from pipeline.specs.skeleton import SkeletonSpec
 
 Array = NDArray[np.float64]
 METHODS = ("lm", "lbfgsb", "lbfgsb-fd")
@@ -193,13 +193,13 @@ def with_mirrored_twins(local: LocalMarkers, spec: SkeletonSpec) -> LocalMarkers
     """``local`` followed by the mirror twin of each marker on a joint that another joint mirrors.
 
     A scanning session paints markers on the scanned (left) side only; a motion-capture actor wears them on
-    both. The twin of ``LUPA01`` on ``l_shoulder`` is ``RUPA01`` (:func:`pipeline.skeleton.twin_label`) on
+    both. The twin of ``LUPA01`` on ``l_shoulder`` is ``RUPA01`` (:func:`pipeline.specs.skeleton.twin_label`) on
     the joint that mirrors ``l_shoulder``, at the mirrored local position ``diag(-1, 1, 1) m``: the skeleton's
     right side is the left's mirror image (mirrored bone translations, rotations ``M R M``), so a twin sits at
     the mirror image of its marker whenever the pose is mirrored. Markers without a left label, on unmirrored
     joints, or whose twin label is already taken get no twin.
     """
-    from pipeline.skeleton import MIRROR_DIAGONAL, twin_label
+    from pipeline.specs.skeleton import MIRROR_DIAGONAL, twin_label
 
     twin_joint = {j.mirror: j.name for j in spec.joints if j.mirror}
     taken = set(local.labels)

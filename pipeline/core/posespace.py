@@ -89,7 +89,7 @@ DATASET_JOINTS: Mapping[str, DatasetJoints] = MappingProxyType({
     "shoulder": DatasetJoints(quaternion=("clavicle", "shoulder"), axis=(), sided=True),
     "torso": DatasetJoints(quaternion=("waist", "abdomen"), axis=(), sided=False),
 })
-"""Per data set of :data:`pipeline.poses.DATASETS`, its joints (base names; see :class:`DatasetJoints`)."""
+"""Per data set of :data:`pipeline.specs.poses.DATASETS`, its joints (base names; see :class:`DatasetJoints`)."""
 
 
 def _readonly(a: Array) -> Array:

@@ -1,5 +1,5 @@
-"""Compiled kernels of the posable body's evaluation (:class:`pipeline.body.PatchSurface`,
-:meth:`pipeline.body.PosableBody.evaluate`), pure functions on arrays.
+"""Compiled kernels of the posable body's evaluation (:class:`pipeline.core.patchsurface.PatchSurface`,
+:meth:`pipeline.body.model.PosableBody.evaluate`), pure functions on arrays.
 
 :func:`evaluate_patches` evaluates eq. 1 (``x = T + d n``) for ``F`` poses, patch by patch, without a temporary
 array of the size of the surface: per patch its control points are gathered, the positions and both
@@ -30,7 +30,7 @@ needed; every vectorised loop runs from 0 over views and indexes ``constant + lo
 runtime offset of unknown sign keeps numba's negative-index wraparound in the loop, and LLVM then leaves it
 scalar); the three coordinates are written out, not looped over, inside the sample loop.
 
-Layout (what :class:`pipeline.body.PatchSurface` builds): ``M`` samples; patch ``i`` holds ``size[i]**2``
+Layout (what :class:`pipeline.core.patchsurface.PatchSurface` builds): ``M`` samples; patch ``i`` holds ``size[i]**2``
 consecutive ones from ``first[i]`` (row-major over its ``(a, b)`` grid, ``a`` along ``u``) and owns those in
 ``box[i] = (a0, a1, b0, b1)``; ``kind[i]`` is 0 for a B-spline patch of the 16 control points ``grid[item[i]]``
 (``(a, b)`` order) with the basis ``bases[size[i]]`` (``[0]`` values, ``[1]`` derivatives, ``(size, 4)`` used),

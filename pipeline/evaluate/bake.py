@@ -52,7 +52,7 @@ def _baked_takes(layout: AssetLayout, motions: dict[str, tuple[str, str, str]]
                  ) -> tuple[list[dict[str, Any]], dict[str, str]]:
     """The takes under ``anim/`` to measure (``name``, ``motion``, ``kind``, ``first``, ``last``, ``shot``) and,
     per take not measured, why. ``motions``: ``{digest: (virtual take, kind, path)}``."""
-    from pipeline.bake import asset_inputs, find_chunks
+    from pipeline.stages.bake import asset_inputs, find_chunks
 
     anim = layout.root / "anim"
     folders = sorted(p for p in anim.iterdir() if p.is_dir()) if anim.is_dir() else []
@@ -119,8 +119,8 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     ``not_measured.<name>``: why a take under ``anim/`` was left out; ``skipped``: why nothing was measured (only
     then); ``level``, ``samples``: the render surface's.
     """
-    from pipeline.bake import asset_settings
-    from pipeline.body import PosableBody
+    from pipeline.body.model import PosableBody
+    from pipeline.stages.bake import asset_settings
 
     settings = asset_settings(layout)
     out: dict[str, Any] = {"takes": {}, "not_measured": {}, "level": settings["level"],

@@ -74,7 +74,7 @@ def summarise(per_example: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_
     """The section's figures from each example's ``(errors (N,) metres, measured (N,) bool)`` (see :func:`section`);
     with ``parts`` (:func:`sample_parts`), also ``per_part``. The pooled figures and ``per_part`` leave out the
     ``excluded`` examples (``scan -> joints`` whose pose the solve could not determine) and, where ``read`` gives an
-    example's ``(N,) bool`` samples that the body reads (:meth:`pipeline.body.PosableBody.example_support`), the
+    example's ``(N,) bool`` samples that the body reads (:meth:`pipeline.body.model.PosableBody.example_support`), the
     samples outside them; ``*_all_mm`` pool every sample of every example; ``per_scan`` is over whole examples."""
     excluded = excluded or {}
     read = read or {}
@@ -138,16 +138,17 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
 
     The pooled figures (coverage, errors, parts) are over the examples the posable body uses: an example whose
     pose the solve could not determine on its own data set's joints (too few markers seen,
-    :func:`pipeline.body.undetermined_examples`) is listed in ``excluded`` (``scan -> joints``) and left out of
+    :func:`pipeline.body.model.undetermined_examples`) is listed in ``excluded`` (``scan -> joints``) and left out of
     them, as the body leaves it out of its data set; its displacement there was cast from a guessed pose.
     They are also over the samples the body reads from each example (``read_share`` of them;
-    :meth:`~pipeline.body.PosableBody.example_support`): a torso scan's arms and a left-arm scan's right arm
+    :meth:`~pipeline.body.model.PosableBody.example_support`): a torso scan's arms and a left-arm scan's right arm
     are displaced and stored like the rest but no pose of the body shows them (eq. 6 blends each data set over
     its own region, and the right side reads the left's mirror), so their error cannot reach the model.
     ``measured_error_all_mm`` and ``filled_error_all_mm`` pool every sample of every example; ``per_scan`` lists
     every example, whole. ``per_part`` adds ``read_share``, the share of the part's samples read.
     """
-    from pipeline.body import PosableBody, underdetermined_pairs, undetermined_examples
+    from pipeline.body.data import underdetermined_pairs
+    from pipeline.body.model import PosableBody, undetermined_examples
     from pipeline.stages.displace import cage_subdivision, example_samples
     from pipeline.usd.cage import read_cage
     from pipeline.usd.skeleton import read_skeleton

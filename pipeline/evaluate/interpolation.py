@@ -2,7 +2,7 @@
 
 For each held-out pose of the truth, its pose is solved from its true markers by IK with the asset's kinematics
 held fixed (as :mod:`pipeline.evaluate.solve` does), the body is evaluated with every method of
-:data:`pipeline.body.METHODS`, and each level-``L`` sample of the body is measured against the true surface
+:data:`pipeline.body.model.METHODS`, and each level-``L`` sample of the body is measured against the true surface
 (closest point on the true mesh), over everything the cage covers. Leave-one-out: each example scan is predicted
 from the others at its own solved pose and measured against its true surface. Limits: the same examples
 evaluated with themselves included (what the template, the displacement and the solved pose reach at all), and
@@ -115,7 +115,7 @@ def sample_regions(body: Any, level: int) -> dict[str, NDArray[np.bool_]]:
     ``creases``: samples within :data:`CREASE_RADIUS` (bind pose) of either elbow joint's centre or either
     armpit point (:data:`ARMPITS`), whatever their region.
     """
-    from pipeline.body import region_of_faces
+    from pipeline.body.model import region_of_faces
 
     sd = body.subdivision
     grids = sd.face_grids(level)
@@ -177,7 +177,7 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path, level: int =
     ``level``, ``samples``, ``blend``, ``k``. With ``oracle``: ``oracle_pose.<method>`` for template, static and
     knn at the pose :func:`fit_pose_to_surface` fits to each true surface for that method (slow: ~5 s a fit).
     """
-    from pipeline.body import METHODS, PosableBody
+    from pipeline.body.model import METHODS, PosableBody
     from pipeline.core.namedpose import skeleton_poses
 
     if not layout.examples_layer.is_file():

@@ -52,7 +52,7 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     """
     from pipeline.core.kinematics import Kinematics
     from pipeline.core.posesolve import LocalMarkers, solve_pose
-    from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
+    from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
     from pipeline.usd.skeleton import read_skeleton
 
     if not layout.skeleton_layer.is_file():
@@ -131,7 +131,7 @@ def true_centre_floor(layout: AssetLayout, session: Session, truth_dir: Path, tr
     import dataclasses
 
     from pipeline.core.posesolve import solve, solve_pose, with_mirrored_twins
-    from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
+    from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
     from pipeline.stages.solve import read_observations
 
     obs, _ = read_observations(session, layout)

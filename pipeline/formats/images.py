@@ -1,7 +1,7 @@
 """8-bit pictures: PNG writing through OpenImageIO, and contact sheets of several pictures.
 
 Images are numpy arrays, ``(H, W, 3)`` (or ``(H, W)``, ``(H, W, 1)``, ``(H, W, 4)``) uint8 sRGB,
-row 0 at the top, as :mod:`pipeline.render` makes them. PNGs are written atomically through
+row 0 at the top, as :mod:`pipeline.pictures.render` makes them. PNGs are written atomically through
 :func:`pipeline.asset.atomic_path`; OpenImageIO stamps no time into them, so the same image
 gives the same bytes.
 """

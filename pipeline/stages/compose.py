@@ -1,6 +1,6 @@
 """compose (paper §5, §6; ARCHITECTURE §3): the delivered USD asset, its pose variants baked by k-NN blending.
 
-Reads the rig, the cage and the examples (through :class:`pipeline.body.PosableBody`), and writes the layers of
+Reads the rig, the cage and the examples (through :class:`pipeline.body.model.PosableBody`), and writes the layers of
 :mod:`pipeline.usd.composed` into the asset folder: one pose layer and one blended displacement atlas (plus its
 MIP-mapped renderer copy) per variant, ``payload.usdc``, and last ``asset.usda``, the interface: a run
 interrupted before the end leaves the previous ``asset.usda`` (or none), never one that names missing files.
@@ -53,9 +53,9 @@ REFERENCE_VARIANT = "reference"
 class ComposeConfig:
     """The compose stage's options.
 
-    ``method``/``k``: the pose-space model of :class:`~pipeline.body.PosableBody` that bakes every variant;
+    ``method``/``k``: the pose-space model of :class:`~pipeline.body.model.PosableBody` that bakes every variant;
     ``selection``: the variant the interface selects; ``edits`` (``{"forearm_length": -0.06}``, metres) and
-    ``girth`` (a factor): an edited body (:func:`pipeline.body.edit_rig`), written under ``edits/<edit_name>/``;
+    ``girth`` (a factor): an edited body (:func:`pipeline.body.edits.edit_rig`), written under ``edits/<edit_name>/``;
     ``usdz``: also package the asset as ``<folder>.usdz`` (variants kept).
     """
 
@@ -249,7 +249,7 @@ def _coverages(layout: AssetLayout, examples: list[str], level: int, n_samples: 
 
 def run(context: StageContext, config: ComposeConfig | None = None) -> StageReport:
     from pipeline import __version__
-    from pipeline.body import PosableBody
+    from pipeline.body.model import PosableBody
     from pipeline.usd.cage import read_cage
     from pipeline.usd.composed import PoseVariant, interface_layer, payload_layer
 

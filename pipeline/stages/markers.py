@@ -34,7 +34,7 @@ from pipeline.core.markerfind import Dots, find_dots
 from pipeline.errors import InputError
 from pipeline.executor import failures
 from pipeline.session import MarkerSet, ScanSpec, Session, read_labels
-from pipeline.templates import load_joint_graph
+from pipeline.specs.templates import load_joint_graph
 
 NAME = "markers"
 HAND_LABEL_RADII = 2.0

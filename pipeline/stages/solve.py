@@ -16,8 +16,8 @@ import numpy as np
 from pipeline.asset import Provenance, file_digest, layer_is_current, save_stage_atomically
 from pipeline.build import StageContext, StageReport
 from pipeline.errors import InputError
-from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
-from pipeline.templates import joint_path
+from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
+from pipeline.specs.templates import joint_path
 
 NAME = "solve"
 MARKER_MODELS = ("blended", "rigid")

@@ -57,11 +57,11 @@ from pipeline.asset import (
     save_stage_atomically,
 )
 from pipeline.build import StageContext, StageReport
-from pipeline.cage import CAGE_TEMPLATE, CageSpec, bind_rings, boundary_edges, load_cage
 from pipeline.core.displacement import DEFAULT_MAX_DISTANCE_FRACTION
 from pipeline.errors import InputError
 from pipeline.executor import failures
 from pipeline.formats.exr import DEFAULT_GUTTER
+from pipeline.specs.cage import CAGE_TEMPLATE, CageSpec, bind_rings, boundary_edges, load_cage
 
 NAME = "template"
 

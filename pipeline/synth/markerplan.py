@@ -118,11 +118,11 @@ class MarkerPlacement:
 
     def with_mirrored_twins(self, triangles: np.ndarray, mirror: np.ndarray) -> MarkerPlacement:
         """The markers a motion-capture actor wears: these, then the mirror twin of each marker on a left
-        joint (``l_*``, label ``L*``: :func:`pipeline.skeleton.twin_label`), on the other side's joint, on the
+        joint (``l_*``, label ``L*``: :func:`pipeline.specs.skeleton.twin_label`), on the other side's joint, on the
         mirror-image triangle with the same weight on each mirrored corner, painted for no data set (scans
         never carry them). ``mirror (V,)``: the subject's vertex at the mirror image of each vertex."""
-        from pipeline.cage import mirror_joint
-        from pipeline.skeleton import twin_label
+        from pipeline.specs.cage import mirror_joint
+        from pipeline.specs.skeleton import twin_label
 
         twin_triangle, corner = mirror_triangles(triangles, mirror)
         rows = []

@@ -7,7 +7,7 @@
     truth/motion/<take>.npz  the true Table-1 pose of every frame, true markers and joint centres,
                              true surfaces at every 30th frame
 
-The motion (:data:`KEYS`) is written in the vocabulary of :mod:`pipeline.poses`: a reach forward,
+The motion (:data:`KEYS`) is written in the vocabulary of :mod:`pipeline.specs.poses`: a reach forward,
 the arm raised into a wave (shoulder rotation and wrist swinging twice), then a torso twist one way
 and the other while the arm comes down, keyframes joined by monotone cubic (PCHIP) curves, so it
 is smooth (C1) and never leaves the range between its keys, which stay inside the ranges the
@@ -16,7 +16,7 @@ the same ground truth as the scans (:func:`pipeline.synth.posing.posed_points`);
 the session's marker placement on that surface, as in a scan.
 
 The BVH is the same poses on the solved skeleton's template, written through the inverse of
-``assets_templates/upper_body/retarget_mocap.toml`` (:func:`pipeline.retarget.to_source`), so
+``assets_templates/upper_body/retarget_mocap.toml`` (:func:`pipeline.motion.retarget.to_source`), so
 retargeting it with that map onto a skeleton with the template's kinematics reproduces
 :func:`pipeline.core.namedpose.skeleton_poses` of the true poses exactly (to the file's 6
 decimals); on a solved skeleton it gives the same joint-angle changes on that skeleton's axes.
@@ -34,8 +34,8 @@ from pipeline.core.namedpose import skeleton_poses
 from pipeline.formats.arrays import write_npz
 from pipeline.formats.bvh import BvhJoint, write_bvh
 from pipeline.formats.trc import trajectories, write_trc
-from pipeline.poses import POSE_PARAMETERS, validated_pose
-from pipeline.retarget import MOCAP_RETARGET, load_retarget, template_skeleton, to_source
+from pipeline.motion.retarget import MOCAP_RETARGET, load_retarget, template_skeleton, to_source
+from pipeline.specs.poses import POSE_PARAMETERS, validated_pose
 from pipeline.synth import posing
 from pipeline.synth.markerplan import MarkerPlacement
 from pipeline.synth.subject import Subject

@@ -1,6 +1,6 @@
 """Which poses a virtual session scans: the paper's Table 1, held-out poses, and named poses.
 
-Angles are degrees, relative to the neutral pose (:mod:`pipeline.poses`). The three data sets
+Angles are degrees, relative to the neutral pose (:mod:`pipeline.specs.poses`). The three data sets
 each vary one group of joints and hold the rest neutral, as the paper's subject did:
 
 * arm (36 scans): elbow bend {0, 60, 90, 130} x elbow twist {0, 60, 130} x wrist {-45, 0, 30};
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.poses import validated_pose
+from pipeline.specs.poses import validated_pose
 
 ARM_GRID = {"l_elbow_bend": (0, 60, 90, 130), "l_elbow_twist": (0, 60, 130), "l_wrist_flexion": (-45, 0, 30)}
 SHOULDER_GRID = {

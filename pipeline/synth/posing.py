@@ -1,4 +1,4 @@
-"""Ground-truth posing of the virtual subject for any pose of :mod:`pipeline.poses`.
+"""Ground-truth posing of the virtual subject for any pose of :mod:`pipeline.specs.poses`.
 
 The posed body is ``dual_quaternion(rest + correctives(pose), bone_transforms(pose))``: MakeHuman's
 skeleton and skin weights, driven by the paper's Table 1 joint angles, plus smooth
@@ -64,7 +64,7 @@ from numpy.typing import NDArray
 
 from pipeline.core.rotations import matrix_to_quat, quat_from_axis_angle, quat_to_matrix
 from pipeline.core.skinning import dual_quaternion
-from pipeline.poses import validated_pose
+from pipeline.specs.poses import validated_pose
 from pipeline.synth.subject import Subject, dominant_bones
 
 Array = NDArray[np.float64]

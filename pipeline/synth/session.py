@@ -31,7 +31,7 @@ from pipeline.errors import InputError
 from pipeline.executor import Executor, SerialExecutor, failures
 from pipeline.formats.arrays import write_npz
 from pipeline.formats.ply import write_ply
-from pipeline.poses import POSE_PARAMETERS
+from pipeline.specs.poses import POSE_PARAMETERS
 from pipeline.synth import posing
 from pipeline.synth.markerplan import MARKER_COLOURS, MarkerPlacement, place_markers
 from pipeline.synth.motion import write_take

@@ -11,7 +11,7 @@ atlas level) from the front:
 
 The panels are written side by side with captions (:func:`pipeline.formats.images.contact_sheet`), and each on
 its own. A colour bar in each colour panel's lower-left corner shows the scale. Shading is
-:func:`pipeline.render.render_mesh` (CPU ray casting).
+:func:`pipeline.pictures.render.render_mesh` (CPU ray casting).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from pipeline.errors import InputError
 from pipeline.formats.images import contact_sheet, write_png
-from pipeline.render import frame_bounds, render_mesh
+from pipeline.pictures.render import frame_bounds, render_mesh
 
 ZERO = np.array([40.0, 70.0, 235.0])
 """sRGB of a zero displacement: blue."""

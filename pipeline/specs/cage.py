@@ -24,13 +24,13 @@ from numpy.typing import NDArray
 
 from pipeline.core.rotations import matrix_to_quat, quat_slerp, quat_to_matrix
 from pipeline.errors import InputError
-from pipeline.templates import UPPER_BODY_DIR, read_toml
+from pipeline.specs.templates import UPPER_BODY_DIR, read_toml
 
 CAGE_TEMPLATE = UPPER_BODY_DIR / "cage.toml"
 CAGE_FORMAT = 1
 SIDES = ("centre", "left")
 DATASETS = ("arm", "shoulder", "torso")
-"""The data sets a face can belong to (``pipeline.poses.DATASETS`` without the reference)."""
+"""The data sets a face can belong to (``pipeline.specs.poses.DATASETS`` without the reference)."""
 
 _TOP_KEYS = {"format", "boundaries", "rings", "bands", "caps"}
 _RING_KEYS = {"name", "side", "frame", "from", "to", "t", "axis", "radius", "points"}

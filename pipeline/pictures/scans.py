@@ -1,7 +1,7 @@
 """Pictures people look at: scans, true surfaces and markers, rendered on the CPU to PNG.
 
 ``posable render`` and the demo call :func:`render_request`; the shading itself is
-:mod:`pipeline.render` (Embree ray casting, no GPU).
+:mod:`pipeline.pictures.render` (Embree ray casting, no GPU).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pipeline.errors import InputError
 from pipeline.formats.arrays import read_npz
 from pipeline.formats.images import contact_sheet, write_png
 from pipeline.formats.meshes import read_scan_mesh
-from pipeline.render import VIEWS, depth_image, frame_bounds, overlay_points, render_mesh
+from pipeline.pictures.render import VIEWS, depth_image, frame_bounds, overlay_points, render_mesh
 
 SKIN_GREY = (200, 190, 182)
 

@@ -13,8 +13,8 @@
 - ``body_edits.png`` (Fig. 8): the body as scanned, with the forearms 6 cm shorter, 20 % thinner and 44 %
   fatter.
 
-Rendering is :mod:`pipeline.render`'s CPU ray casting, at subdivision level 4 (25k samples; the body's own level
-when it is coarser, i.e. the atlas level of the asset); labels are drawn by
+Rendering is :mod:`pipeline.pictures.render`'s CPU ray casting, at subdivision level 4 (25k samples; the body's own
+level when it is coarser, i.e. the atlas level of the asset); labels are drawn by
 :func:`pipeline.formats.images.contact_sheet`.
 """
 
@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.formats.images import contact_sheet, write_png
-from pipeline.render import Camera, look_at, render_mesh
+from pipeline.pictures.render import Camera, look_at, render_mesh
 
 LEVEL = 4
 PANEL = (640, 360)
@@ -35,7 +35,7 @@ PANEL = (640, 360)
 DATASET_COLOURS = {"arm": (70, 165, 80), "shoulder": (225, 170, 40), "torso": (60, 110, 200)}
 """sRGB of each data set at weight 1 (the cage picture's hues, stronger)."""
 if TYPE_CHECKING:
-    from pipeline.body import PosableBody
+    from pipeline.body.model import PosableBody
 
 STATIC_COLOUR = (200, 60, 55)
 ERROR_MAX_MM = 10.0
@@ -79,9 +79,9 @@ def _colour_bar(width: int, vmax_mm: float) -> NDArray[np.uint8]:
 
 def _camera(points: list[NDArray[np.float64]], view: str | tuple[float, float, float], size: tuple[int, int],
             margin: float = 1.06) -> Camera:
-    """A camera looking along ``-view`` (a :data:`pipeline.render.VIEWS` name or a direction towards the camera)
-    at the centre of ``points``, just far enough back that every point is in the picture (with ``margin``)."""
-    from pipeline.render import VIEWS
+    """A camera looking along ``-view`` (a :data:`pipeline.pictures.render.VIEWS` name or a direction towards the
+    camera) at the centre of ``points``, just far enough back that every point is in the picture (with ``margin``)."""
+    from pipeline.pictures.render import VIEWS
 
     allp = np.concatenate(points)[::7]
     centre = 0.5 * (allp.min(axis=0) + allp.max(axis=0))
@@ -114,7 +114,7 @@ def farthest_example(body: PosableBody, dataset: str) -> str:
 
 def blend_picture(body: PosableBody, size: tuple[int, int] = PANEL) -> NDArray[np.uint8]:
     """Fig. 6: three example poses coloured by their data set's weight and a combined pose by all three."""
-    from pipeline.body import DATASETS
+    from pipeline.body.data import DATASETS
 
     tri = body.triangles(body.level)
     weights = body.blend_weights(body.level)
@@ -151,7 +151,7 @@ def blend_picture(body: PosableBody, size: tuple[int, int] = PANEL) -> NDArray[n
 def interpolation_picture(body: PosableBody, size: tuple[int, int] = (420, 420), steps: int = 4) -> NDArray[np.uint8]:
     """Fig. 7: k-NN bodies from the reference pose to an arm example and to a shoulder example, with the static
     body (red) at the last pose of each row."""
-    from pipeline.body import interpolate_poses
+    from pipeline.body.poses import interpolate_poses
 
     tri = body.triangles(body.level)
     rest = body.rest_pose()
@@ -225,7 +225,8 @@ def edits_picture(body: PosableBody, size: tuple[int, int] = PANEL) -> NDArray[n
 def body_pictures(asset_dir: Path, out_dir: Path, truth_dir: Path | None = None) -> list[Path]:
     """Write the pictures of the module docstring into ``out_dir``; returns their paths (the error picture only
     with ``truth_dir``, a virtual session's truth folder)."""
-    from pipeline.body import PosableBody, read_body_data
+    from pipeline.body.data import read_body_data
+    from pipeline.body.model import PosableBody
 
     data = read_body_data(asset_dir)
     body = PosableBody(data, level=min(LEVEL, data.atlas_level))

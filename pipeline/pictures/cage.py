@@ -4,7 +4,7 @@
 the scan in its recorded colours with the control net over it (edges as dotted lines, control points as discs),
 and the Catmull-Clark limit surface at level 3 with its control faces in a checkerboard tinted by data set
 (torso blue, shoulder gold, arm green, overlaps in between), with the same net. Shading and visibility are
-:mod:`pipeline.render`'s (CPU ray casting); net elements behind a surface are hidden.
+:mod:`pipeline.pictures.render`'s (CPU ray casting); net elements behind a surface are hidden.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.errors import InputError
-from pipeline.render import VIEWS, depth_image, frame_bounds, overlay_points, render_mesh
+from pipeline.pictures.render import VIEWS, depth_image, frame_bounds, overlay_points, render_mesh
 
 DATASET_COLOURS = {"torso": (120, 160, 215), "shoulder": (230, 190, 80), "arm": (120, 190, 120)}
 """sRGB tint of each data set's faces; a face in several sets gets their mean."""
@@ -75,7 +75,7 @@ def cage_picture(asset_dir: str | Path, scan: str, view: str = "front", width: i
     """The cage in ``scan``'s pose: ``(H, W, 3) uint8``, scan and net on the left, limit surface and net on the right.
 
     ``asset_dir``: a built asset (template stage done); ``scan``: a scan of its session; ``view``: one of
-    :data:`pipeline.render.VIEWS`; ``width``: pixels of the whole picture (each panel is half).
+    :data:`pipeline.pictures.render.VIEWS`; ``width``: pixels of the whole picture (each panel is half).
     """
     from pipeline.asset import AssetLayout
     from pipeline.core.cage import posed_cage

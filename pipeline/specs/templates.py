@@ -13,7 +13,7 @@ from pathlib import Path
 
 from pipeline.errors import InputError
 
-TEMPLATES_DIR = Path(__file__).resolve().parent.parent / "assets_templates"
+TEMPLATES_DIR = Path(__file__).resolve().parents[2] / "assets_templates"
 UPPER_BODY_DIR = TEMPLATES_DIR / "upper_body"
 SKELETON_TEMPLATE = UPPER_BODY_DIR / "skeleton.toml"
 JOINT_KINDS = ("free", "quaternion", "axis", "end")

@@ -1,7 +1,7 @@
 """The skeleton template with its solve parameters: bone translations, axes, mirror pairs, locks (§3.1, §3.3).
 
 ``assets_templates/upper_body/skeleton.toml`` (format: ``docs/skeleton-format.md``) declares the
-joint graph that :func:`pipeline.templates.load_joint_graph` reads, plus, per joint, the default
+joint graph that :func:`pipeline.specs.templates.load_joint_graph` reads, plus, per joint, the default
 bone translation from its parent, the default axis of single-axis joints and the joint it mirrors,
 and per data set the joints whose rotations are locked at zero. :func:`load_skeleton` parses and
 validates all of it into a frozen :class:`SkeletonSpec`, the input of
@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pipeline.errors import InputError
-from pipeline.templates import SKELETON_TEMPLATE, load_joint_graph, read_toml
+from pipeline.specs.templates import SKELETON_TEMPLATE, load_joint_graph, read_toml
 
 SKELETON_FORMAT = 1
 ROTATION_KINDS = ("quaternion", "axis")
@@ -134,7 +134,7 @@ def _mirrored(v: tuple[float, float, float], sign: float) -> tuple[float, float,
 def load_skeleton(path: str | Path = SKELETON_TEMPLATE, markers: Mapping[str, str] | None = None) -> SkeletonSpec:
     """Read and validate a skeleton template; with ``markers`` (label -> joint) also check the markers.
 
-    The joint graph is checked by :func:`pipeline.templates.load_joint_graph` (unknown parent,
+    The joint graph is checked by :func:`pipeline.specs.templates.load_joint_graph` (unknown parent,
     cycle, duplicate, second root, bad kind); then: the root is the only ``free`` joint; every
     other joint has a translation (3 numbers, metres) unless it mirrors another; every ``axis``
     joint an axis (non-zero) and no other joint one; a mirror names an earlier joint of the same

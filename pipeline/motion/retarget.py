@@ -46,7 +46,7 @@ from pipeline.core.kinematics import Kinematics, Poses
 from pipeline.core.rotations import matrix_to_quat, quat_from_axis_angle, quat_to_matrix
 from pipeline.errors import InputError
 from pipeline.formats.bvh import POSITION_CHANNELS, ROTATION_CHANNELS, Bvh, BvhJoint, euler_angles
-from pipeline.templates import UPPER_BODY_DIR, read_toml
+from pipeline.specs.templates import UPPER_BODY_DIR, read_toml
 
 Array = NDArray[np.float64]
 RETARGET_FORMAT = 1
@@ -80,7 +80,7 @@ class TargetSkeleton:
 def template_skeleton(spec=None, base_translation: Array | tuple[float, float, float] = (0.0, 1.0, 0.0)
                       ) -> TargetSkeleton:
     """The skeleton template's own defaults (bone translations, axes) as a :class:`TargetSkeleton`."""
-    from pipeline.skeleton import load_skeleton
+    from pipeline.specs.skeleton import load_skeleton
 
     spec = spec or load_skeleton()
     names = spec.names

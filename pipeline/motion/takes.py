@@ -4,7 +4,7 @@ Two routes, both ending in :class:`pipeline.core.kinematics.Poses` of the solved
 frame) with the take's frame rate and frame numbers:
 
 - **BVH** (another skeleton's joint angles) goes through a retarget map
-  (:mod:`pipeline.retarget`), as the paper drove its model with another person's motion capture;
+  (:mod:`pipeline.motion.retarget`), as the paper drove its model with another person's motion capture;
 - **TRC / C3D** (marker trajectories) are solved by inverse kinematics with the rig's kinematics
   and local marker positions held fixed (:func:`pipeline.core.posesolve.solve_pose`, eq. 3 over
   one frame), frame by frame, each frame starting from the previous frame's solution (the first
@@ -24,13 +24,13 @@ from numpy.typing import NDArray
 
 from pipeline.core.kinematics import Kinematics, Poses
 from pipeline.errors import InputError
-from pipeline.retarget import RetargetMap, TargetSkeleton, load_retarget
-from pipeline.retarget import retarget as retarget_poses
+from pipeline.motion.retarget import RetargetMap, TargetSkeleton, load_retarget
+from pipeline.motion.retarget import retarget as retarget_poses
 
 if TYPE_CHECKING:
     from pipeline.core.posesolve import LocalMarkers
     from pipeline.formats.trc import MarkerTrajectories
-    from pipeline.skeleton import SkeletonSpec
+    from pipeline.specs.skeleton import SkeletonSpec
 
 Array = NDArray[np.float64]
 MOTION_SUFFIXES = (".bvh", ".trc", ".c3d")
@@ -38,7 +38,7 @@ MOTION_SUFFIXES = (".bvh", ".trc", ".c3d")
 
 @dataclass(frozen=True)
 class Rig(TargetSkeleton):
-    """The solved rig as motion needs it: the :class:`~pipeline.retarget.TargetSkeleton` fields (names,
+    """The solved rig as motion needs it: the :class:`~pipeline.motion.retarget.TargetSkeleton` fields (names,
     parents, kinds, solved kinematics, the reference scan's base translation) plus the skeleton
     template ``spec`` (kinds, locks) and the solved ``local_markers``."""
 
@@ -49,7 +49,7 @@ class Rig(TargetSkeleton):
 def load_rig(skeleton_layer: str | os.PathLike[str]) -> Rig:
     """The solved rig of an asset (``rig/skeleton.usda``, :func:`pipeline.usd.skeleton.read_skeleton`)."""
     from pipeline.core.posesolve import LocalMarkers
-    from pipeline.skeleton import SKELETON_TEMPLATE, load_skeleton
+    from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
     from pipeline.usd.skeleton import read_skeleton
 
     path = Path(skeleton_layer)
@@ -158,7 +158,7 @@ def load_motion(path: str | os.PathLike[str], rig: Rig, retarget: RetargetMap | 
                 *, take: str | None = None, dataset: str | None = None, first_frame: int = 1) -> Motion:
     """Read a take and turn it into poses of ``rig``, dispatching on the file's suffix.
 
-    ``.bvh`` needs ``retarget`` (a :class:`~pipeline.retarget.RetargetMap` or its file); its
+    ``.bvh`` needs ``retarget`` (a :class:`~pipeline.motion.retarget.RetargetMap` or its file); its
     frames are numbered from ``first_frame``. ``.trc`` and ``.c3d`` are solved by IK
     (:func:`solve_markers`, ``dataset`` its locks) and keep the file's frame numbers. Raises
     :class:`~pipeline.errors.InputError` for an unknown suffix, a missing map, or any problem of

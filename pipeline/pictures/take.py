@@ -3,7 +3,7 @@
 The frames are read with usd-core from ``anim/<take>/shot.usda`` (the value clips over the composed asset), so
 the picture shows what a DCC or renderer gets: the render mesh ``/Body/Rig/surface`` at each chosen frame, every
 panel from the same camera (framing all of them), labelled with its frame number and time. Rendering is
-:mod:`pipeline.render`'s CPU ray casting.
+:mod:`pipeline.pictures.render`'s CPU ray casting.
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def take_contact_sheet(asset_dir: Path, take: str, frames: list[int] | None = No
                        columns: int = 4, panel: tuple[int, int] = PANEL) -> NDArray[np.uint8]:
     """The contact sheet ``(H, W, 3)`` uint8 of ``frames`` of the take (``count`` evenly spread when None)."""
     from pipeline.formats.images import contact_sheet
-    from pipeline.render import look_at, render_mesh
+    from pipeline.pictures.render import look_at, render_mesh
 
     chosen, points, triangles, fps = read_take_frames(shot_path(asset_dir, take), frames, count)
     allp = np.concatenate(points)[::11]

@@ -140,7 +140,7 @@ def _render_pictures(layout: AssetLayout, session: Any, truth_dir: Path | None, 
             failed[name] = f"could not be drawn: {type(exc).__name__}: {exc}"
 
     if session is not None:
-        from pipeline.pictures import scan_picture, session_pictures
+        from pipeline.pictures.scans import scan_picture, session_pictures
 
         if (session.truth_dir / "truth.json").is_file():
             attempt("subject.png", lambda: session_pictures(session.root, folder))
@@ -155,23 +155,23 @@ def _render_pictures(layout: AssetLayout, session: Any, truth_dir: Path | None, 
                                                                                             scans[:8]]))
             attempt("reference_scan.png", real_session)
     if layout.cage_layer.is_file() and layout.skeleton_layer.is_file() and session is not None:
-        from pipeline.cage_pictures import cage_picture
+        from pipeline.pictures.cage import cage_picture
 
         attempt("cage.png", lambda: write_png(folder / "cage.png",
                                               cage_picture(layout.root, session.reference_scan, "front", 900)))
     if layout.examples_layer.is_file():
         try:
-            from pipeline.displacement_pictures import displacement_pictures
+            from pipeline.pictures.displacement import displacement_pictures
         except ImportError:
             displacement_pictures = None
         if displacement_pictures is not None:
             attempt("displacement_{scan}.png", lambda: displacement_pictures(layout.root, folder))
-        from pipeline.body_pictures import body_pictures
+        from pipeline.pictures.body import body_pictures
 
         truth = truth_dir if truth_dir is not None and (truth_dir / "truth.json").is_file() else None
         attempt("body_blend_weights.png", lambda: body_pictures(layout.root, folder, truth))
     for take in _takes(layout):
-        from pipeline.take_pictures import take_contact_sheet
+        from pipeline.pictures.take import take_contact_sheet
 
         attempt(f"take_{take}.png", lambda take=take: write_png(folder / f"take_{take}.png",
                                                                 take_contact_sheet(layout.root, take)))

@@ -1,9 +1,9 @@
 """``posable bake``: a take baked through the posable body into chunked USD caches and value clips (ARCHITECTURE §3).
 
-A take (BVH through a retarget map, or TRC/C3D markers solved by IK: :func:`pipeline.motion.load_motion`) is a pose
-per frame of the solved skeleton. Each frame's pose goes through :class:`pipeline.body.PosableBody` with the model
-the asset was composed with (``knn``, k = 8, at the asset's surface level, as recorded in the payload), each pose
-evaluated on its own (so a frame's points never depend on how the take was cut into chunks), and the frames are
+A take (BVH through a retarget map, or TRC/C3D markers solved by IK: :func:`pipeline.motion.takes.load_motion`) is a
+pose per frame of the solved skeleton. Each frame's pose goes through :class:`pipeline.body.model.PosableBody` with
+the model the asset was composed with (``knn``, k = 8, at the asset's surface level, as recorded in the payload), each
+pose evaluated on its own (so a frame's points never depend on how the take was cut into chunks), and the frames are
 written, with their normals and extents from one compiled pass (:mod:`pipeline.core.meshkernels`), as
 time samples into one layer per chunk, ``anim/<take>/<take>.<first>-<last>.usdc``, atomically. Then
 ``UsdUtils.StitchClips`` gathers the chunks into ``anim/<take>/<take>.usda`` (value clips) and ``shot.usda``
@@ -271,7 +271,7 @@ class _Baker:
     parents."""
 
     def __init__(self, task: ChunkTask) -> None:
-        from pipeline.body import PosableBody
+        from pipeline.body.model import PosableBody
 
         self.body = PosableBody.load(task.asset, method=task.method, k=task.k, level=task.level)
         self.faces = np.ascontiguousarray(self.body.faces(task.level), dtype=np.int64)
@@ -444,7 +444,7 @@ def _motion_frames(path: Path, take: str) -> Any:
     """A take's frame numbers and rate (and kind) without its poses, read as :func:`load_motion` reads them."""
     from types import SimpleNamespace
 
-    from pipeline.motion import MOTION_SUFFIXES
+    from pipeline.motion.takes import MOTION_SUFFIXES
 
     suffix = path.suffix.lower()
     if suffix == ".bvh":
@@ -465,8 +465,8 @@ def _motion_frames(path: Path, take: str) -> Any:
 
 def make_plan(asset: str | os.PathLike[str], motion_path: str | os.PathLike[str], options: BakeOptions) -> BakePlan:
     """Read the asset and the take and decide the chunks (module docstring); nothing is written."""
-    from pipeline.motion import load_motion, load_rig
-    from pipeline.retarget import MOCAP_RETARGET
+    from pipeline.motion.retarget import MOCAP_RETARGET
+    from pipeline.motion.takes import load_motion, load_rig
     from pipeline.usd.cage import read_cage
 
     take = options.take

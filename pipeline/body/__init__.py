@@ -1,0 +1,6 @@
+"""The posable body (paper §5): the pose-space model of a built asset, evaluated fast.
+
+:mod:`.model` holds :class:`~pipeline.body.model.PosableBody`; :mod:`.data` reads the asset's layers into
+arrays, :mod:`.edits` edits the rig (§6), :mod:`.poses` builds, mirrors and blends poses. The limit surface it
+evaluates is :class:`pipeline.core.patchsurface.PatchSurface`.
+"""
