@@ -5,9 +5,9 @@ bench_scans and the displace benchmark built it, else the quick session, built h
 ``compose.variants``, ``compose.bytes`` {``interface``, ``payload``, ``poses``}. The baseline is the naive layout:
 every variant's render points authored inside the variant set of one flat layer (``flat.usdc``, the same
 points). ``compose.open_seconds`` {``ours``, ``flat``} is opening the asset, selecting one variant and reading its
-points; ``open_ratio`` = flat / ours. Measured on the quick asset: 13 ms against 0.5 ms (0.04x): crate reads a
-flat layer's arrays lazily, so the flat layout opens faster, and what the per-pose layers buy is incremental
-writes (a new or re-baked pose rewrites one file) rather than opening speed.
+points; ``open_ratio`` = flat / ours, below 1 (docs/results.md): crate reads a flat layer's arrays lazily, so
+the flat layout opens faster, and what the per-pose layers buy is incremental writes (a new or re-baked pose
+rewrites one file) rather than opening speed.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """Peak memory: a whole build of a session and a level-5 bake of its take, each in a child process of its own.
 
-The stable keys (ARCHITECTURE §5): ``memory.build_peak_mib`` and ``memory.bake_peak_mib``.
+The stable keys: ``memory.build_peak_mib`` and ``memory.bake_peak_mib`` (docs/design.md, "Benchmarks and their
+stable keys").
 
 - ``build``: every stage of ``posable build`` (serial, as by default) of the session into a new asset
   (``WORK/memory/<preset>-asset``), in one child process: its peak resident set size (``VmHWM``, MiB; not
@@ -119,7 +120,7 @@ def run(work: Path | None = None, preset: str = "quick") -> dict:
                  "points": settings["points"], "frames": frames, "over_floor_mib": baked["peak_mib"] - floor},
         "seconds": time.perf_counter() - started,
     }
-    out["build_peak_mib"], out["bake_peak_mib"] = built["peak_mib"], baked["peak_mib"]  # ARCHITECTURE §5's keys
+    out["build_peak_mib"], out["bake_peak_mib"] = built["peak_mib"], baked["peak_mib"]  # the stable keys
     out["ratio_vs_goal"] = max(built["peak_mib"], baked["peak_mib"]) / GOAL_MIB
     out["ratio_vs_floor"] = max(built["peak_mib"], baked["peak_mib"]) / floor
     print(f"memory ({preset}, {scans} scans): build peak {built['peak_mib']:.0f} MiB, level-{settings['level']} bake "

@@ -2,7 +2,7 @@
 
 Each benchmark runs its own baseline in the same process (serial vs processes, OpenSubdiv, the
 paper's solver, ...) and reports the ratio, so the numbers mean something on a noisy machine.
-Keys listed in ARCHITECTURE §5 are stable.
+Keys listed in docs/design.md, "Benchmarks and their stable keys", are stable.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ RESULTS = Path(__file__).resolve().parent / "results.json"
 BENCHMARKS = ("bench_scans", "bench_subdivision", "bench_solve", "bench_displace", "bench_posespace_weights",
               "bench_posespace", "bench_compose", "bench_bake", "bench_memory")
 """In order: ``bench_scans`` makes the paper session in the work folder that later benchmarks build on.
-``bench_memory`` measures the paper session bench_scans made (issue 11: a paper-session build and a level-5 bake
-under 4 GiB), or the quick one with ``POSABLE_BENCH_MEMORY_PRESET=quick``."""
+``bench_memory`` measures the paper session bench_scans made (the goal: a paper-session build and a level-5 bake
+each under 4 GiB, docs/reliability.md), or the quick one with ``POSABLE_BENCH_MEMORY_PRESET=quick``."""
 
 
 def machine() -> dict:

@@ -1,4 +1,4 @@
-"""The bad-input corpus through the real command line (issue 11): every fault is exit status 2 and one line.
+"""The bad-input corpus through the real command line (docs/reliability.md): every fault is exit status 2 and one line.
 
 ``tests/data/bad/`` (written by ``tools/make_bad_corpus.py``, listed in its README) holds one minimal session
 folder per session, scan, marker-set or labels fault, run with ``posable build``, and one motion file per take

@@ -497,7 +497,7 @@ def test_baked_surfaces_are_near_the_true_surfaces(asset, session, body, kind) -
         still[int(frame)] = float(true.distance(rest).mean() * 1000.0)
     print(f"{kind}: mean distance to the true surface (mm) at frames {means}; the rest pose's: {still}")
     assert list(means) == [1, 31, 61, 91]
-    # Loose bounds that a wrong pose mapping (frames, joints, axes) breaks: the rest pose is 50-80 mm off here.
+    # Loose bounds that a wrong pose mapping (frames, joints, axes) breaks: the rest pose is centimetres off here.
     assert np.mean(list(means.values())) < 10.0 and max(means.values()) < 15.0, means
     assert all(means[f] < still[f] / 3 for f in (31, 61, 91)), (means, still)
 

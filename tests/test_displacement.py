@@ -62,7 +62,7 @@ def test_sphere_distances_match_analytic(template, sphere) -> None:
     assert d.min() < -0.015 and d.max() > 0.010  # both ray directions are exercised
     bound = tessellation_bound(vertices, triangles, origins, normals, exact)
     error = np.abs(d - exact)
-    assert (error <= bound + 1e-9).all()  # measured: max error 6.05e-5 m, the bound's 6.06e-5 m
+    assert (error <= bound + 1e-9).all()  # the polyhedron's own departure from the sphere
     assert error.max() < 7e-5
     # The reported triangle is the one hit: the hit point lies in it.
     caster = RayCaster(vertices, triangles)

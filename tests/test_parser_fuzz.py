@@ -1,4 +1,4 @@
-"""Every parser and config loader either parses or raises InputError: never another exception (issue 11).
+"""Every parser and config loader either parses or raises InputError: never another exception (docs/reliability.md).
 
 Each reader gets arbitrary bytes and damaged copies of a small valid file (truncations, byte flips,
 junk lines, deleted or repeated lines, numbers swapped for awkward ones); the TOML loaders also get

@@ -20,7 +20,7 @@ def _sphere(n: int = 40, radius: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _numpy_refined(out, o, d, lo, normals, v0):
-    """The float64 re-intersection as numpy (what RayCaster.first_hits did before the kernel)."""
+    """The float64 re-intersection as numpy, the reference the kernel must match."""
     triangle = np.asarray(out["primID"], dtype=np.int64)
     triangle[np.asarray(out["geomID"]) < 0] = -1
     t = np.full(len(o), np.inf)
@@ -76,7 +76,7 @@ def test_nearer_valid_hits_equal_the_numpy_selection():
         t[:50] = 0.02  # ties between the two rays
         sides.append((t, tri))
     d, tri = nearer_valid_hits(*sides[0], *sides[1], unit, normals, limit, 0.1)
-    # numpy reference: the loop of cast_displacements before the kernel.
+    # numpy reference: the nearer valid hit chosen per side, as the kernel must choose it.
     d_ref, tri_ref, best = np.full(n, np.nan), np.full(n, -1), np.full(n, np.inf)
     for sign, (t, tr) in zip((1.0, -1.0), sides, strict=True):
         hit = tr >= 0

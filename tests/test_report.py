@@ -15,7 +15,7 @@ import pytest
 
 from pipeline.pictures.report import write_report
 
-pytestmark = pytest.mark.slow  # one asset built through compose, measured and drawn (about 3 minutes on 2 cores)
+pytestmark = pytest.mark.slow  # one asset built through compose, measured and drawn
 
 SCANS = ("arm_05", "shoulder_03", "torso_04")
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

@@ -1,16 +1,14 @@
 """Motion in: retargeting a BVH onto the skeleton, and marker trajectories solved to poses by IK.
 
-Measured on the fixture below (quick, seed 0, the 10 scans of :data:`SCANS` + reference,
-ingest/markers/solve; 2026-12-12) for the virtual take ``reach_wave_twist`` (120 frames, 3.8 %
-marker dropouts), IK with fixed kinematics, warm-started frame by frame: marker residual 5.6 mm
-RMS mean, 7.6 max (the virtual skin slides over the bones, docs/results.md); upper-arm and
-forearm directions within 1.2 / 3.2 degrees (max) of the true joint centres; world rotations
-against the true Table-1 poses on the solved skeleton, mean / max degrees: waist 1.2 / 3.6,
-abdomen 1.7 / 3.4, clavicle 4.9 / 8.1, shoulder 1.1 / 1.5, elbow 2.0 / 3.7 (bend angle 1.6 / 3.0),
-wrist flexion 4.3 / 9.1; the forearm twist is the weak spot (10 / 22: the subject's twist is
-spread over two bones and the skin, so forearm markers turn about half as much). The BVH through
-``retarget_mocap.toml`` reproduces the true poses to 4e-8 on the template's kinematics (the
-file's 6 decimals) and to 0.5 degrees (mean) on the solved one, whose axes are not the template's.
+The fixture below (quick, seed 0, the 10 scans of :data:`SCANS` + reference, through
+ingest/markers/solve) with the virtual take ``reach_wave_twist`` (120 frames, a few per cent of
+marker dropouts): IK with fixed kinematics, warm-started frame by frame, keeps the marker residual
+within millimetres (the virtual skin slides over the bones, docs/results.md), the upper arm and
+forearm within a few degrees of the true joint centres' directions, and each joint's world rotation
+near the true Table-1 pose on the solved skeleton; the forearm twist is the weak spot (the subject's
+twist is spread over two bones and the skin, so forearm markers turn about half as much). The BVH
+through ``retarget_mocap.toml`` reproduces the true poses to 1e-6 on the template's kinematics (the
+file's 6 decimals) and moves like the markers' IK on the solved one, whose axes are not the template's.
 The bounds below leave room for the marker plan and the solve to change.
 """
 

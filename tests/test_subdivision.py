@@ -262,7 +262,7 @@ def test_matches_opensubdiv_index_by_index(osd, name):
 
 
 def test_cube_checked_values(osd):
-    """The notes' figures for the [-1, 1]^3 cube: corner limit 0.5 at level 0, face-centre limit 30.222/36 at L1."""
+    """Known values for the [-1, 1]^3 cube: corner limit 0.5 at level 0, face-centre limit 30.222/36 at L1."""
     mesh = cube()
     sub = _subdivision(mesh)
     positions0, normals0, _ = sub.limit(mesh[0], 0)
@@ -290,8 +290,8 @@ def test_face_grids_are_opensubdiv_ptex_parameters(osd, name):
     """The limit at grid[f, i, j] equals OpenSubdiv's limit stencil at ptex face f, (u, v) = (i, j) / 2^L.
 
     Normals are compared away from extraordinary vertices: there OpenSubdiv's patches are Gregory end caps,
-    whose corner tangents only approximate the limit (measured 6.6e-3 rad at isolation level 1, 9e-4 at 3 on
-    the valence-5 vertices of quad_icosahedron), while the index-by-index test checks the exact limit normals.
+    whose corner tangents only approximate the limit, while the index-by-index test checks the exact limit
+    normals.
     """
     mesh = box_surface(3, 4, 3) if name == "box" else MESHES[name]()
     sub = _subdivision(mesh)

@@ -77,7 +77,7 @@ def test_near_quadratic_field_is_close(grid_plate: ThinPlate) -> None:
         holes = (x - 32) ** 2 + (y - 24) ** 2 < radius**2
         filled, _ = grid_plate.fill(np.where(holes, np.nan, field))
         error = np.abs(filled - field).max()
-        assert error < 1e-3 * np.ptp(field[holes])  # measured 4.2e-4 for every radius
+        assert error < 1e-3 * np.ptp(field[holes])  # a smooth quadratic is nearly reproduced, whatever the radius
         assert error < 2e-4 * np.ptp(field)
 
 
@@ -95,7 +95,7 @@ def test_lambda_ramps_over_three_rings(grid_plate: ThinPlate) -> None:
 
 def test_data_outside_the_ramp_is_unchanged(grid_plate: ThinPlate) -> None:
     # Rings >= 5 appear in no weighted row and are copied bit for bit; ring 4 (lambda = 1) sits in the
-    # smoothness rows of ring 3 and moves a little, measured here on noisy data.
+    # smoothness rows of ring 3 and moves a little, bounded here on noisy data.
     faces, x, y = GRID
     rng = np.random.default_rng(7)
     sigma = 5e-4
@@ -105,7 +105,7 @@ def test_data_outside_the_ramp_is_unchanged(grid_plate: ThinPlate) -> None:
     ring = graph_distance(faces, len(x), holes)
     np.testing.assert_array_equal(filled[ring >= 5], field[ring >= 5])
     moved = np.abs(filled - field)[ring == 4]
-    assert moved.max() < 0.5 * sigma  # measured 0.16 sigma (rms 0.06 sigma)
+    assert moved.max() < 0.5 * sigma  # well within the noise
     assert np.sqrt(np.mean(moved**2)) < 0.1 * sigma
 
 
@@ -120,7 +120,7 @@ def test_fill_crosses_control_face_borders_and_extraordinary_vertices() -> None:
     assert len(touched) == 3
     filled, _ = plate.fill(np.where(holes, np.nan, field))
     error = np.abs(filled - field)[holes].max()
-    assert error < 0.05 * np.ptp(field[holes])  # measured 3.3 % on this coarse (1538-vertex) surface
+    assert error < 0.05 * np.ptp(field[holes])  # 5 %: a coarse (1538-vertex) surface
 
 
 def test_filling_never_gives_nan_or_inf(grid_plate: ThinPlate) -> None:

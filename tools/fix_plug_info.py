@@ -1,7 +1,7 @@
 """Fill in the CMake placeholders usdGenSchema leaves in schemas/resources/plugInfo.json.
 
 A codeless schema plugin has no library: LibraryPath is empty and the resources are beside
-plugInfo.json (notes/usd-26.11.md section 6). Rewrites the file only when its content changes.
+plugInfo.json (docs/design.md, "USD facts posable relies on"). Rewrites the file only when its content changes.
 """
 
 from __future__ import annotations

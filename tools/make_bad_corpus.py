@@ -1,4 +1,4 @@
-"""Write the bad-input corpus that ``tests/test_bad_input.py`` runs the CLI on (issue 11, "Reliability").
+"""Write the bad-input corpus that ``tests/test_bad_input.py`` runs the CLI on (docs/reliability.md, "Bad input").
 
 Usage::
 
@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_OUT = ROOT / "tests" / "data" / "bad"
 PATCH_MARKER = "PELV01"
 PATCH_RADIUS = 0.025  # metres around the marker's dot
-SEED = 11  # the garbage bytes' generator (the issue's number)
+SEED = 11  # the garbage bytes' generator, fixed so every run writes the same corpus
 
 
 @dataclass(frozen=True)

@@ -34,9 +34,8 @@ Array = NDArray[np.float64]
 DEFAULT_MAX_DISTANCE_FRACTION = 0.5
 """:func:`default_max_distance` in units of the mean control-face edge length. Rays from a limit surface start
 crossing at about its radius of curvature, which on a limb cage of 6-8 points per ring is one to 1.5 edge
-lengths; half an edge keeps well inside that and still covers a refitted template's typical 1-2 cm gap. Tightening it
-after the refit (0.3, 0.2 edges) was measured on the quick session: the measured error stays 0.234 mm, coverage falls
-(0.781 -> 0.767 -> 0.743) and the filled error rises, so it stays at 0.5 (docs/design.md, "Refit")."""
+lengths; half an edge keeps well inside that and still covers a refitted template's typical 1-2 cm gap. A tighter
+cut only turns measured samples into holes and raises the filled error (docs/design.md, "Refit"; docs/results.md)."""
 
 
 def cast_displacements(
@@ -67,8 +66,9 @@ def cast_displacements(
         slips through a shared edge costs one sample of a field that is hole-filled anyway).
     order : (N,) int, a permutation of the samples: the order the rays go to Embree in (the answer keeps the
         samples' order). Rays that start near each other visit the same BVH nodes, so a coherent order runs
-        faster: :meth:`~pipeline.core.subdivision.Subdivision.tile_order` (the atlas's tiles one after another) runs
-        1.6x the level-``L`` vertex order, whose new face and edge points of each level come after all the old ones.
+        faster: :meth:`~pipeline.core.subdivision.Subdivision.tile_order` (the atlas's tiles one after another) keeps
+        them together, unlike the level-``L`` vertex order, whose new face and edge points of each level come after
+        all the old ones.
 
     Returns
     -------
@@ -120,7 +120,7 @@ def cast_displacements(
     if order is None and len(rays) == len(o):  # every sample castable, in order: no gathered copies
         o_rays, unit_rays, limit_rays = np.ascontiguousarray(o), unit, np.ascontiguousarray(limit)
     else:
-        # np.take: a third of the time of fancy indexing for (N, 3) rows.
+        # np.take: faster than fancy indexing for (N, 3) rows.
         o_rays, unit_rays, limit_rays = np.take(o, rays, axis=0), np.take(unit, rays, axis=0), np.take(limit, rays)
     t_plus, tri_plus = caster.first_hits(o_rays, unit_rays, t_max=limit_rays)
     reach = minus_reach(t_plus, tri_plus, unit_rays, caster.face_normals, limit_rays, min_facing_cosine)

@@ -7,14 +7,13 @@ float32, their area-weighted unit vertex normals (a quad's area vector is the cr
 :func:`pipeline.core.meshnormals.vertex_normals`) rounded to float32, and the frame's extent, in two passes over
 the mesh and no temporary array but one ``(N, 3)`` accumulator.
 
-The arithmetic is the numpy reference's (the sparse-operator normals the bake used before,
-``incidence @ cross(diagonal_02 @ x, diagonal_13 @ x)`` normalised by ``sqrt(einsum("ij,ij->i", n, n))``) to the
-bit: the same float64 operations in the same order, so chunks are byte-identical to the ones baked before the
-kernel. In particular a diagonal is summed as scipy's CSR product sums it (from 0, the smaller vertex index
-first), a vertex's normal is summed from 0 over its faces in face order, and its squared length is
-``(x*x + z*z) + y*y``, the order numpy's vectorised ``einsum`` sums three terms in. Plain IEEE arithmetic (no
-fast math, no FP contraction), compiled on first use and cached on disk (``cache=True``), single-threaded, the
-GIL released.
+The arithmetic is the sparse-operator numpy formula's (``incidence @ cross(diagonal_02 @ x, diagonal_13 @ x)``
+normalised by ``sqrt(einsum("ij,ij->i", n, n))``) to the bit: the same float64 operations in the same order, so a
+chunk's bytes are the ones that formula gives. In particular a diagonal is summed as scipy's CSR product sums it
+(from 0, the smaller vertex index first), a vertex's normal is summed from 0 over its faces in face order, and its
+squared length is ``(x*x + z*z) + y*y``, the order numpy's vectorised ``einsum`` sums three terms in. Plain IEEE
+arithmetic (no fast math, no FP contraction), compiled on first use and cached on disk (``cache=True``),
+single-threaded, the GIL released.
 """
 
 from __future__ import annotations

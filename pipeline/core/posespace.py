@@ -415,7 +415,7 @@ def _neighbour_graph(faces: ArrayLike, n: int, positions: Array | None) -> sp.cs
     a, b = np.triu_indices(f.shape[1], k=1)
     pairs = np.sort(np.stack([f[:, a].ravel(), f[:, b].ravel()], axis=1), axis=1).astype(np.int64)
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-    key = np.unique(pairs[:, 0] * n + pairs[:, 1])  # the unique rows in row order (np.unique(axis=0), 10x faster)
+    key = np.unique(pairs[:, 0] * n + pairs[:, 1])  # unique rows in row order, as one int64 key
     pairs = np.stack([key // n, key % n], axis=1)
     if positions is None:
         weight = np.ones(len(pairs))

@@ -68,7 +68,7 @@ class RayCaster:
     triangles : (T, 3) int, indices into ``vertices``; the winding defines :attr:`face_normals`.
     robust : Embree's watertight traversal (``RTC_SCENE_FLAG_ROBUST``): a ray aimed exactly at an edge shared by
         two triangles cannot slip through between them. The scanner's laser rays need it (a leak there is a
-        spot on the far side of the body); without it traversal runs about 1.3x faster, which suits rays whose
+        spot on the far side of the body); without it traversal runs faster, which suits rays whose
         rare leak costs one sample of a hole-filled field (displacement casting).
 
     The arrays are copied (float64 and int64), so later changes by the caller do not affect the

@@ -1,16 +1,15 @@
 """Compiled per-ray kernels of :mod:`pipeline.core.raycast` and :mod:`pipeline.core.displacement`, pure
 functions on arrays.
 
-Embree answers a batch of rays in float32 (:mod:`pipeline.core.raycast`, "Precision"); what follows it, per
-ray, is a handful of dot products with the hit triangle: the float64 re-intersection with that triangle's plane
+Embree answers a batch of rays in float32 (:mod:`pipeline.core.raycast`, "Precision"); what follows it, per ray,
+is a handful of dot products with the hit triangle: the float64 re-intersection with that triangle's plane
 (:func:`refined_hits`), and for displacement casting the facing test and the choice of the nearer of the two
 rays from a sample (:func:`nearer_valid_hits`). Written as numpy, each of those steps is a gather of the hit
-triangles' normals and corners and a pass over the whole batch, about as long as Embree's own traversal of
-these short rays (measured: numpy post-processing halved the displacement rays per second); one loop per ray
-keeps the triangle's data in registers. Plain IEEE arithmetic in program order (no fast math): distances equal
-the numpy formulas' to 1e-15 m (numpy's einsum pairs the three products differently), the choice of
-hits exactly (tests/test_raycast_kernels.py). Compiled on first use and cached on disk;
-the GIL is released.
+triangles' normals and corners and a pass over the whole batch, about as long as Embree's own traversal of these
+short rays; one loop per ray keeps the triangle's data in registers. Plain IEEE arithmetic in program order (no
+fast math): distances equal the numpy formulas' to 1e-15 m (numpy's einsum pairs the three products
+differently), the choice of hits exactly (tests/test_raycast_kernels.py). Compiled on first use and cached on
+disk; the GIL is released.
 """
 
 from __future__ import annotations
@@ -104,8 +103,9 @@ def minus_reach(t_plus: Array, tri_plus: NDArray[np.int64], unit: Array, normals
 
     Where the ``+n`` hit is valid (:func:`nearer_valid_hits`' rule) a ``-n`` hit beyond it cannot win, so the
     ``-n`` ray stops there (widened by a relative and absolute ``1e-6``, more than Embree's float32 error, so a
-    near tie is still decided in float64 as before); elsewhere it goes to ``limit``. The answer of
-    :func:`nearer_valid_hits` is unchanged; the ``-n`` traversal is shorter. Arguments as there.
+    near tie is still decided in float64); elsewhere it goes to ``limit``. The answer of
+    :func:`nearer_valid_hits` is the same as with the full-length ray; the ``-n`` traversal is shorter.
+    Arguments as there.
     """
     reach = np.empty(len(t_plus))
     _reach(t_plus, tri_plus, unit, normals, limit, float(min_facing_cosine), 1e-6, reach)

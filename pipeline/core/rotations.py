@@ -39,8 +39,8 @@ def cross3(a: Array, b: Array, axis: int = -1) -> Array:
     """``a x b`` of 3-vectors laid along ``axis`` of both (the other axes broadcast), e.g. ``(N, 3)`` rows, or
     ``(..., 3, N)`` columns with ``(..., 3, 1)``.
 
-    The same products and differences as ``np.cross``, so the same bits, without its axis moves and copies: the
-    solve's Jacobians had spent a fifth of the whole solve in ``np.cross`` (paper session, 4.8 of 22 s profiled).
+    The same products and differences as ``np.cross``, so the same bits, without its axis moves and copies, which
+    made ``np.cross`` a large share of the solve's Jacobians (the solve's time with each: docs/results.md).
     """
     a0, a1, a2 = np.moveaxis(a, axis, 0)
     b0, b1, b2 = np.moveaxis(b, axis, 0)

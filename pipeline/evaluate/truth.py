@@ -22,7 +22,7 @@ def truth_index(truth_dir: Path) -> dict[str, Any]:
 
 def mocap_marker_labels(index: dict[str, Any]) -> list[str]:
     """The labels of the held-out poses' and motion takes' markers (both arms: the scans' markers and their mirror
-    twins), in the order of their ``markers`` arrays; a truth written before the twins has the scans' labels."""
+    twins), in the order of their ``markers`` arrays; a truth without ``mocap_marker_labels`` has the scans' labels."""
     return list(index.get("mocap_marker_labels", index["marker_labels"]))
 
 

@@ -1,4 +1,7 @@
-"""Displacement atlases: one OpenEXR image per example, one tile per control face (ARCHITECTURE §3, displace).
+"""Displacement atlases: one OpenEXR image per example, one tile per control face.
+
+The displace stage writes one per example scan, ``displacement/<scan>.exr``, and compose one per pose
+(docs/design.md, "Stages and the asset folder").
 
 Layout (:class:`AtlasLayout`). Control face ``f`` at level ``L`` carries ``S x S`` samples, ``S = 2^L + 1``
 (:meth:`pipeline.core.subdivision.Subdivision.face_grids`: ``grid[f, i, j]`` at ``(u, v) = (i, j) / 2^L``). Its
@@ -9,12 +12,13 @@ centres reads only that tile. Tiles sit in cells of ``C = S + 2 * gutter`` texel
 ``f // columns`` counted from the top of the image; unused cells are zero. Inside a tile ``u`` runs to the right
 and ``v`` upwards, as ``s`` and ``t`` do, so a tile reads the right way round in an image viewer.
 
-Texture coordinates follow USD: st ``(0, 0)`` is the lower-left corner of the image as displayed, while
-image (OpenEXR, OpenImageIO, numpy) row 0 is the top row; so the sample at texel column ``x`` and image row
-``y`` has ``st = ((x + 0.5) / W, 1 - (y + 0.5) / H)`` (notes/usd-26.11.md §2). :func:`atlas_uv` maps ``(face,
-u, v)`` to that st, and :func:`face_corner_st` gives the four corner st of every control face, for authoring
-``primvars:st`` (faceVarying, ``faceVaryingLinearInterpolation = "all"``) on the cage: st is then bilinear in
-each face's ``(u, v)``, so at every level-``L`` vertex the renderer samples exactly that sample's texel centre.
+Texture coordinates follow USD: st ``(0, 0)`` is the lower-left corner of the image as displayed, while image
+(OpenEXR, OpenImageIO, numpy) row 0 is the top row; so the sample at texel column ``x`` and image row ``y`` has
+``st = ((x + 0.5) / W, 1 - (y + 0.5) / H)`` (docs/design.md, "USD facts posable relies on"). :func:`atlas_uv`
+maps ``(face, u, v)`` to that st, and :func:`face_corner_st` gives the four corner st of every control face, for
+authoring ``primvars:st`` (faceVarying, ``faceVaryingLinearInterpolation = "all"``) on the cage: st is then
+bilinear in each face's ``(u, v)``, so at every level-``L`` vertex the renderer samples exactly that sample's
+texel centre.
 
 File (:func:`write_atlas`, :func:`read_atlas`): a single-part scanline OpenEXR, ZIP (lossless), float32
 channels ``displacement`` (metres along the limit normal; 0 is on the template) and ``coverage`` (1 measured,
@@ -62,7 +66,7 @@ MAX_LEVEL = 16
 """The finest subdivision level an atlas may declare (65,537 samples a tile side; posable writes 3 to 6)."""
 
 # Renderer copies get a fixed DateTime: make_texture stamps the current time otherwise, and the same atlas
-# must give the same bytes (ARCHITECTURE §2). The date is the one arrays.py stamps into .npz entries.
+# must give the same bytes (docs/design.md, "Conventions"). The date is the one arrays.py stamps into .npz entries.
 _FIXED_DATETIME = "1980:01:01 00:00:00"
 
 _ATTRS: dict[str, type] = {

@@ -1,4 +1,4 @@
-"""``posable bake``: a take baked through the posable body into chunked USD caches and value clips (ARCHITECTURE §3).
+"""``posable bake``: a take baked through the posable body into chunked USD caches and value clips.
 
 A take (BVH through a retarget map, or TRC/C3D markers solved by IK: :func:`pipeline.motion.takes.load_motion`) is a
 pose per frame of the solved skeleton. Each frame's pose goes through :class:`pipeline.body.model.PosableBody` with
@@ -7,7 +7,7 @@ pose evaluated on its own (so a frame's points never depend on how the take was 
 written, with their normals and extents from one compiled pass (:mod:`pipeline.core.meshkernels`), as
 time samples into one layer per chunk, ``anim/<take>/<take>.<first>-<last>.usdc``, atomically. Then
 ``UsdUtils.StitchClips`` gathers the chunks into ``anim/<take>/<take>.usda`` (value clips) and ``shot.usda``
-references the asset and plays them (:mod:`pipeline.usd.clips`).
+references the asset and plays them (:mod:`pipeline.usd.clips`; docs/design.md, "Stages and the asset folder").
 
 Three ways to run (docs/baking.md):
 
@@ -73,10 +73,10 @@ DEFAULT_CHUNK = 25
 """Frames per chunk when ``--chunk`` is not given."""
 CHUNK_THREADS = 1
 """BLAS/OpenMP threads while a chunk is evaluated. A frame is many small matrix products, which threads only slow
-down (several times over on a loaded machine); parallelism is across chunks, one worker process each."""
+down; parallelism is across chunks, one worker process each."""
 EVALUATE_BATCH = 4
-"""Frames per ``PosableBody.evaluate_many`` call in a chunk: ~10 MB of float64 points at level 5 (1 to 16 frames
-measured the same within the noise, 32 two to three times slower a frame)."""
+"""Frames per ``PosableBody.evaluate_many`` call in a chunk: ~10 MB of float64 points at level 5, within the
+batch sizes that cost no more a frame than single frames (docs/results.md)."""
 LOCK_NAME = ".bake.lock"
 TAKE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_-]*$")
 _TEMP_MARK = ".tmp-"

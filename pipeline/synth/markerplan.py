@@ -9,14 +9,14 @@ joint carries: where that joint's bones hold at least :attr:`Region.min_share` o
 and the bones of the neighbouring segment at most :attr:`Region.max_other`.
 
 That is where a studio puts tracking markers: on the middle of a segment and on bony landmarks,
-not across a joint where skin stretches between two bones. It matters for the skeleton (measured
-in ``docs/solve-accuracy.md``): MakeHuman's skin over the clavicle and acromion follows the upper
-arm by 20-40 %, so markers there, treated as riding the clavicle, drag the solved shoulder centre
-about 10 mm toward the neck. No skin of the rig is carried more than half by the clavicle, so the
+not across a joint where skin stretches between two bones. It matters for the skeleton
+(docs/solve-accuracy.md, "What moved the shoulder"): MakeHuman's skin over the clavicle and acromion
+follows the upper arm in part, so markers there, treated as riding the clavicle, drag the solved shoulder
+centre toward the neck. No skin of the rig is carried more than half by the clavicle, so the
 girdle gets a few markers where the arm's share is smallest, and the chest the markers it gives up.
 The torso's and the chest's markers go in mirror pairs (:attr:`Region.paired`), as a studio paints the trunk: they pin
-the skeleton's midline, and an unpaired layout let the skin's slide shift it by up to 5 mm, twice that in the
-shoulder width (docs/solve-accuracy.md, session 5).
+the skeleton's midline, which one-sided skin slide would otherwise shift, and the shoulder width by twice that
+(docs/design.md, "Virtual trunk markers in mirror pairs").
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ class Region:
     horizontal heads see while the arms are out with the palms down); ``paired``: placed in mirror pairs, half
     on the left (``x > 0``) and each one's mirror image on the right, as a studio places markers on the
     midline's segments (the torso's markers pin where the skeleton's midline lies, and one-sided skin slide
-    shifts it: measured in docs/solve-accuracy.md); ``also_painted``: data sets it is painted for besides its own
+    shifts it: see the module docstring); ``also_painted``: data sets it is painted for besides its own
     group's (the chest and the girdle stay painted for the torso scans: see the module docstring)."""
 
     joint: str

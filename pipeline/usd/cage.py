@@ -1,4 +1,6 @@
-"""The skinned control cage as UsdSkel: ``template/cage.usda`` (ARCHITECTURE §3, template; paper §4.1).
+"""The skinned control cage as UsdSkel: ``template/cage.usda`` (paper §4.1).
+
+The template stage writes it (docs/design.md, "Stages and the asset folder").
 
 Prim tree::
 

@@ -1,6 +1,7 @@
-"""Baked takes as USD value clips: chunk layers, the stitched clip layer and the shot (ARCHITECTURE §3, bake).
+"""Baked takes as USD value clips: chunk layers, the stitched clip layer and the shot (the bake stage).
 
-Layers of ``asset/anim/<take>/`` (notes/usd-26.11.md §5, §8; docs/file-formats.md)::
+Layers of ``asset/anim/<take>/`` (docs/design.md, "Stages and the asset folder" and "USD facts posable relies
+on"; docs/file-formats.md)::
 
     <take>.<first>-<last>.usdc  one chunk: time samples at frames first..last (time code = frame number) of
                                 /Body/Rig/surface  points, normals (vertex), extent      the render mesh
@@ -65,8 +66,8 @@ def _root_metadata(layer: Any, frame_rate: float, start: float, end: float) -> N
 class Vec3fFrames:
     """``frames`` new ``Vt.Vec3fArray`` of ``count`` points each (``arrays``) and writable float32 numpy views of
     their storage (``views[i]``, ``(count, 3)``): what a chunk's per-frame points or normals are computed into, so
-    that :func:`chunk_layer` stores them with no copy (``Vt.Vec3fArray.FromNumpy`` converts element by element:
-    ~2 ms a frame for 100k points, more than evaluating them).
+    that :func:`chunk_layer` stores them with no copy (``Vt.Vec3fArray.FromNumpy`` converts element by element,
+    which costs more than evaluating the points).
 
     USD's Python buffer of a ``VtArray`` is read-only (arrays are copy-on-write and may share storage); these
     arrays are new and unshared, so writing their storage in place is what ``VtArray::data()`` would allow in C++.

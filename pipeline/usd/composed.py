@@ -1,6 +1,6 @@
 """The delivered asset: ``asset.usda`` (interface), ``payload.usdc`` (body) and ``poses/<pose>.usdc`` (per pose).
 
-Layers and prim tree (ARCHITECTURE §3, compose; notes/usd-26.11.md §4)::
+Layers and prim tree (compose; docs/design.md, "Stages and the asset folder" and "USD facts posable relies on")::
 
     asset.usda      the interface a DCC or a layout opens: light, ascii
       /Body             Xform, default prim, kind component, assetInfo, extentsHint over every pose,
@@ -24,11 +24,11 @@ Layers and prim tree (ARCHITECTURE §3, compose; notes/usd-26.11.md §4)::
     poses/<pose>.tex.exr  its tiled MIP-mapped copy for renderers (channel Y), what the material reads
 
 Why per-pose layers: a new or re-baked pose writes one file (compose skips poses whose layer is current, so a
-rerun after a crash resumes), and a stage opens only the selected variant's layer. Opening is not faster than
-one flat crate layer holding every pose (crate reads arrays lazily: 13 ms against 0.5 ms on the quick asset,
-``make bench`` ``compose.open_seconds``); the layout is for writing incrementally, not for reading.
-Points are only authored inside the variants (in pose layers),
-never on the base prim, which would win over every variant (notes §0.4). Every path is anchored and relative, so
+rerun after a crash resumes), and a stage opens only the selected variant's layer. Opening is slower than
+one flat crate layer holding every pose (crate reads arrays lazily; ``make bench`` ``compose.open_seconds``,
+docs/results.md); the layout is for writing incrementally, not for reading.
+Points are only authored inside the variants (in pose layers), never on the base prim, which would win over
+every variant (docs/design.md, "USD facts posable relies on"). Every path is anchored and relative, so
 the folder can move. ``metersPerUnit = 1``, ``upAxis = "Y"`` on every layer.
 """
 

@@ -1,4 +1,4 @@
-"""USD layers of range scans: ``scans/<scan>.usdc`` (ARCHITECTURE §3, ingest).
+"""USD layers of range scans: ``scans/<scan>.usdc`` (ingest; docs/design.md, "Stages and the asset folder").
 
 Prim tree::
 

@@ -1,7 +1,7 @@
 """The one place that knows posable's USD schema plugin (``schemas/``) is registered.
 
 usd-core builds its schema registry when the first stage is created; a plugin registered
-later is known as a type but has no prim definitions (notes/usd-26.11.md §6). Importing
+later is known as a type but has no prim definitions (docs/design.md, "USD facts posable relies on"). Importing
 ``pipeline`` puts the plugin on ``PXR_PLUGINPATH_NAME`` before ``pxr`` is imported, which covers
 every stage of the process and of its workers. :func:`register_schemas` checks that it worked
 and registers explicitly when ``pxr`` was imported first; if even that is too late (a stage

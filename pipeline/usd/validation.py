@@ -1,7 +1,8 @@
 """``posable validate``: posable's own USD validators, run with every validator usd-core ships.
 
 The project's checks are stage validators registered with ``UsdValidation`` under the keyword
-:data:`KEYWORD` (notes/usd-26.11.md §7), so any tool that runs validators by keyword runs them too:
+:data:`KEYWORD` (docs/design.md, "USD facts posable relies on"), so any tool that runs validators by keyword
+runs them too:
 
 - ``posable:PoseVariantTopology``: in every ``pose`` variant the render surface has as many points (and normals)
   as its topology addresses, all finite;
