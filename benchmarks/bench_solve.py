@@ -7,10 +7,9 @@ with finite-difference gradients, cut off after ``fd_seconds``), ``lm_cauchy``, 
 stage's default loss (Cauchy at the least-squares RMS, which refines the least-squares fit), and ``lm_stage``, the
 stage's whole default solve (that loss, the markerset's mirror pairs, the rotations the markers do not need held
 while the skeleton is solved, and the skin blend weights solved last).
-Keys ``solve.lm.seconds``,
-``solve.lbfgsb.seconds`` and ``solve.speedup_vs_lbfgsb`` are the project's stable ones
-(ARCHITECTURE §5); ``solve.lbfgsb.cost_ratio`` is L-BFGS-B's final cost over LM's (>= 1: LM got
-at least as low).
+Keys ``solve.lm.seconds``, ``solve.lbfgsb.seconds`` and ``solve.speedup_vs_lbfgsb`` are the project's stable ones
+(docs/design.md, "Benchmarks and their stable keys"); ``solve.lbfgsb.cost_ratio`` is L-BFGS-B's final cost over LM's
+(>= 1: LM got at least as low).
 
     python -m benchmarks.bench_solve SESSION [--fd-seconds 120] [--lbfgsb-seconds S] [--lm-only] [--json OUT]
 """
@@ -26,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.core.posesolve import MarkerObservations, SolveResult, solve
+from pipeline.core.posesolve import MarkerObservations, SolveOptions, SolveResult, solve
 from pipeline.session import load_markerset
 from pipeline.specs.skeleton import load_skeleton
 from pipeline.stages.solve import SolveConfig
@@ -71,10 +70,9 @@ def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
     obs = truth_observations(session_dir)
     spec = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
     # Scans where the hand is nearly hidden are solved anyway, as the solve stage does.
-    lm = solve(spec, obs, method="lm", underdetermined="allow")
-    lm_cauchy = solve(spec, obs, method="lm", robust="cauchy", underdetermined="allow")
-    lm_stage = solve(spec, truth_observations(session_dir, pairs=True), method="lm", robust="cauchy",
-                     underdetermined="allow", blended=True, hold_tolerance=SolveConfig().hold_tolerance)
+    lm = solve(spec, obs, SolveOptions(method="lm", underdetermined="allow"))
+    lm_cauchy = solve(spec, obs, SolveOptions(method="lm", robust="cauchy", underdetermined="allow"))
+    lm_stage = solve(spec, truth_observations(session_dir, pairs=True), SolveConfig().options())
     out: dict[str, Any] = {
         "solve.session": str(Path(session_dir).resolve()), "solve.scans": len(obs.scans),
         "solve.markers": len(obs.labels), "solve.observations": int(np.isfinite(obs.positions[..., 0]).sum()),
@@ -86,8 +84,8 @@ def run(session_dir: str | os.PathLike[str], fd_seconds: float = 120.0,
         out[f"solve.{key}.seconds_vs_lm"] = round(result.seconds / lm.seconds, 2)
     if lm_only:
         return out
-    lbfgsb = solve(spec, obs, method="lbfgsb", underdetermined="allow", max_seconds=lbfgsb_seconds)
-    fd = solve(spec, obs, method="lbfgsb-fd", underdetermined="allow", max_seconds=fd_seconds)
+    lbfgsb = solve(spec, obs, SolveOptions(method="lbfgsb", underdetermined="allow", max_seconds=lbfgsb_seconds))
+    fd = solve(spec, obs, SolveOptions(method="lbfgsb-fd", underdetermined="allow", max_seconds=fd_seconds))
     out |= _figures("solve.lbfgsb", lbfgsb) | _figures("solve.lbfgsb_fd", fd)
     out["solve.speedup_vs_lbfgsb"] = round(lbfgsb.seconds / lm.seconds, 2)
     out["solve.lbfgsb.cost_ratio"] = lbfgsb.cost / lm.cost

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from pipeline.core import kinematics as kin
-from pipeline.core.posesolve import LocalMarkers, MarkerObservations, solve, solve_pose
+from pipeline.core.posesolve import LocalMarkers, MarkerObservations, SolveOptions, solve, solve_pose
 from pipeline.core.rotations import quat_from_axis_angle, quat_to_matrix
 from pipeline.errors import InputError
 from pipeline.specs.skeleton import load_skeleton
@@ -150,7 +150,7 @@ def exact():
 
 @pytest.fixture(scope="module")
 def exact_solution(spec, exact):
-    return solve(spec, exact.observations, bone_prior=0.0)
+    return solve(spec, exact.observations, SolveOptions(bone_prior=0.0))
 
 
 def _same_rotations(a: np.ndarray, b: np.ndarray) -> float:
@@ -215,7 +215,7 @@ def test_a_far_template_does_not_bias_the_bones(spec):
         return float(np.abs(result.kinematics.bone_translations[solved]
                             - small.kinematics.bone_translations[solved]).max())
 
-    held = solve(spec, small.observations, prior_rounds=0)
+    held = solve(spec, small.observations, SolveOptions(prior_rounds=0))
     free = solve(spec, small.observations)
     assert held.converged and free.converged
     assert error(held) > 0.005  # the template's pull, with the prior at the template
@@ -250,8 +250,8 @@ def test_the_prior_holds_only_what_the_markers_leave_open(spec):
 def test_what_the_markers_leave_open_is_held_at_the_subjects_size(spec):
     """A subject a third larger than the template whose wrists turn in no scan: the hand's markers ride the forearm
     and the wrist's centre could be anywhere along it. The prior holds it where the template's is once scaled to
-    the subject: a tall subject's forearm as long as his decided bones say, not the template's 25 cm (measured on
-    the virtual tall male, seed 8: his wrist held 85 mm short of the truth at the template's own size)."""
+    the subject: a tall subject's forearm as long as his decided bones say, not the template's 25 cm
+    (docs/solve-accuracy.md)."""
     tall = _truth(seed=6, scale=4 / 3, still=("l_wrist", "r_wrist"), noise=0.0005)
     wrist = tall.model.index("l_wrist")
     result = solve(spec, tall.observations)
@@ -267,17 +267,17 @@ def test_the_subjects_scale_is_read_only_from_what_the_markers_decide():
     """The scale of the template along the decided directions (least squares), bounded; 1 where they hold too little
     of the template to say how large the subject is (a session of the reference scan alone decides one direction
     across the bones: read from it, the skeleton came out 10^9 m long)."""
-    from pipeline.core.posesolve import SCALE_SHARE, SUBJECT_SCALES, _subject_scale
+    from pipeline.core.solveprior import SCALE_SHARE, SUBJECT_SCALES, subject_scale
 
     template = np.array([0.25, 0.27, 0.15, 0.2, 0.0, 0.001])
     solved = 1.3 * template + np.array([0.0, 0.0, 0.0, 0.0, 0.05, -0.2])  # the last two: the undecided ones
     decided = np.array([True, True, True, True, False, False])
-    assert _subject_scale(template, solved, decided) == pytest.approx(1.3, abs=1e-12)
-    assert _subject_scale(template, 3.0 * template, decided) == SUBJECT_SCALES[1]
+    assert subject_scale(template, solved, decided) == pytest.approx(1.3, abs=1e-12)
+    assert subject_scale(template, 3.0 * template, decided) == SUBJECT_SCALES[1]
     sideways = np.array([False, False, False, False, True, True])  # 1e-6 of the template's squared length
     assert float(template[sideways] @ template[sideways]) < SCALE_SHARE * float(template @ template)
-    assert _subject_scale(template, solved, sideways) == 1.0
-    assert _subject_scale(template, solved, np.zeros(6, dtype=bool)) == 1.0
+    assert subject_scale(template, solved, sideways) == 1.0
+    assert subject_scale(template, solved, np.zeros(6, dtype=bool)) == 1.0
 
 
 @pytest.mark.parametrize("robust", [None, "cauchy"])
@@ -286,8 +286,8 @@ def test_both_methods_reach_the_same_minimum(spec, robust):
     # One fixed objective (the prior at the template: no re-centred rounds, where L-BFGS-B crawls). With the Cauchy
     # loss, LM's steps carry the loss's own curvature and lengthen where the model falls short (the paper's minimiser
     # is the reference for where that objective's minimum is).
-    lm = solve(spec, truth.observations, method="lm", robust=robust, prior_rounds=0)
-    lbfgsb = solve(spec, truth.observations, method="lbfgsb", robust=robust, prior_rounds=0)
+    lm = solve(spec, truth.observations, SolveOptions(method="lm", robust=robust, prior_rounds=0))
+    lbfgsb = solve(spec, truth.observations, SolveOptions(method="lbfgsb", robust=robust, prior_rounds=0))
     assert lm.converged and lbfgsb.converged
     assert abs(lbfgsb.cost - lm.cost) <= 1e-5 * lm.cost
     if robust is None:  # (the Cauchy objective has minima of one cost that set aside different markers)
@@ -310,15 +310,15 @@ def test_mirror_pairs_pin_the_midline(spec):
     def midline_error(result) -> float:
         return abs(result.frames[obs.reference, result.joints.index("abdomen"), 0, 3] - true_x)
 
-    pinned = solve(spec, obs, prior_rounds=0)
-    free = solve(spec, replace(obs, mirror_pairs=()), prior_rounds=0)
-    # Measured: 0.05 mm with the pairs, 12.6 mm without (seeds 0-3: 0.05-0.7 mm against 0.3-12.6 mm).
+    pinned = solve(spec, obs, SolveOptions(prior_rounds=0))
+    free = solve(spec, replace(obs, mirror_pairs=()), SolveOptions(prior_rounds=0))
+    # The noise moves the midline by millimetres without the pairs; with them it stays where the paint is symmetric.
     assert midline_error(pinned) < 0.2e-3 and midline_error(free) > 5e-3
     a, b = np.array(obs.mirror_pairs).T
     local = pinned.local_markers.positions
     asymmetry = np.abs(local[a] - local[b] * [-1.0, 1.0, 1.0]).max()
     assert asymmetry < 2e-3  # ten observations' worth: the noise leaves them a little apart
-    lbfgsb = solve(spec, obs, method="lbfgsb", prior_rounds=0)
+    lbfgsb = solve(spec, obs, SolveOptions(method="lbfgsb", prior_rounds=0))
     assert abs(lbfgsb.cost - pinned.cost) <= 1e-5 * pinned.cost
     np.testing.assert_allclose(lbfgsb.local_markers.positions, local, atol=2e-4)
 
@@ -346,33 +346,33 @@ def test_ik_with_blended_markers_recovers_the_poses(spec):
     assert _same_rotations(fit.poses.rotations, expected.rotations[1:]) < 1e-6
     np.testing.assert_allclose(fit.poses.base_translation, expected.base_translation[1:], atol=1e-6)
     rigid = solve_pose(spec, truth.kinematics, LocalMarkers(labels, joints, truth.local), frames)
-    assert rigid.residual.mean() > 3e-3, rigid.residual  # measured 3.0-7.1 mm
+    assert rigid.residual.mean() > 3e-3, rigid.residual
 
 
 def test_blended_solve_keeps_the_rigid_skeleton_and_fits_the_skin(spec):
-    """``solve(blended=True)``: the skeleton is the rigid solve's (held while the weights are solved), the residual
-    falls to a fraction, the weights come out near the truth's and stay in [0, 1] (0 in the padding columns); on
-    rigid markers every weight stays at zero."""
+    """``SolveOptions(blended=True)``: the skeleton is the rigid solve's (held while the weights are solved), the
+    residual falls to a fraction, the weights come out near the truth's and stay in [0, 1] (0 in the padding
+    columns); on rigid markers every weight stays at zero."""
     truth = _truth(seed=4, blend=BLENDED, twist_on_hinge=True)
     rigid = solve(spec, truth.observations)
-    blended = solve(spec, truth.observations, blended=True)
+    blended = solve(spec, truth.observations, SolveOptions(blended=True))
     assert rigid.local_markers.blend is None
     np.testing.assert_array_equal(blended.kinematics.bone_translations, rigid.kinematics.bone_translations)
     np.testing.assert_array_equal(blended.kinematics.axes, rigid.kinematics.axes)
-    assert blended.rms < 0.5 * rigid.rms, (blended.rms, rigid.rms)  # measured 1.5 against 3.6 mm
+    assert blended.rms < 0.5 * rigid.rms, (blended.rms, rigid.rms)
     weights = blended.local_markers.blend
     joints = np.array(truth.observations.joints)
     influence = kin.skin_influences(truth.model, np.array([truth.model.index(j) for j in joints]))
     own = np.array([truth.model.index(j) for j in joints])[:, None]
     assert weights.min() >= 0.0 and weights.max() <= 1.0 and (weights[influence == own] == 0.0).all()
     assert weights.sum(axis=1).max() <= 1.0
-    # Measured medians: forearm 0.33, shoulder 0.06 (the skeleton they are solved on is the rigid solve's, which
-    # has taken up some of the lag). The chest's are not recoverable and come out near 0: one weight shared by every
+    # Near the truth's but below it: the skeleton they are solved on is the rigid solve's, which has taken up some
+    # of the lag. The chest's are not recoverable and come out near 0: one weight shared by every
     # marker of a joint whose rotation is free in those scans is only a smaller rotation of it.
     for joint in ("l_forearm", "l_shoulder"):
         got = np.median(weights[joints == joint, 0])
         assert abs(got - BLENDED[joint][0]) < 0.07, (joint, weights[joints == joint])
-    exact = solve(spec, _truth().observations, blended=True)
+    exact = solve(spec, _truth().observations, SolveOptions(blended=True))
     assert exact.local_markers.blend.max() < 1e-5 and exact.rms < 1e-6
 
 
@@ -382,14 +382,14 @@ def test_rotations_the_markers_do_not_need_are_held(spec):
     recovered (the poses refitted with every rotation free)."""
     still = {"l_clavicle": (5, 6), "l_wrist": (2,)}
     truth = _truth(seed=3, still_in=still)
-    result = solve(spec, truth.observations, bone_prior=0.0, hold_tolerance=1e-4)
+    result = solve(spec, truth.observations, SolveOptions(bone_prior=0.0, hold_tolerance=1e-4))
     scans = truth.observations.scans
     assert sorted(result.held) == sorted((scans[s], joint) for joint, where in still.items() for s in where)
     assert result.converged and result.rms < 1e-9
     np.testing.assert_allclose(result.kinematics.bone_translations, truth.kinematics.bone_translations, atol=1e-6)
     assert _same_rotations(result.poses.rotations, truth.poses.rotations) < 1e-6
     with pytest.raises(InputError, match="hold_tolerance"):
-        solve(spec, truth.observations, hold_tolerance=0.0)
+        SolveOptions(hold_tolerance=0.0)
 
 
 def test_mirror_pairs_off_the_midline_are_input_errors(spec, exact):
@@ -412,8 +412,8 @@ def test_robust_loss_flags_a_mislabelled_marker(spec, exact, loss):
     m = next(m for m, j in enumerate(obs.joints) if j == "l_shoulder" and np.isfinite(positions[s, m, 0]))
     positions[s, m] += [0.024, 0.0, 0.032]  # the dot labelled m is a neighbour's, 4 cm away
     mislabelled = replace(obs, positions=positions)
-    robust = solve(spec, mislabelled, robust=loss, bone_prior=0.0)
-    plain = solve(spec, mislabelled, bone_prior=0.0)
+    robust = solve(spec, mislabelled, SolveOptions(robust=loss, bone_prior=0.0))
+    plain = solve(spec, mislabelled, SolveOptions(bone_prior=0.0))
     # The loss refines the least-squares fit, at that fit's RMS distance (no prior rounds here: the same fit).
     assert robust.robust_scale == pytest.approx(plain.rms, rel=1e-9)
     assert [(o.scan, o.label) for o in robust.outliers] == [("arm_02", obs.labels[m])]
@@ -435,11 +435,11 @@ def test_underdetermined_joint_is_an_error_naming_joint_and_scans(spec, exact):
                                                    "markers on it or below it are seen in scans arm_01 (2 seen), "
                                                    "arm_03 (2 seen)")):
         solve(spec, short)
-    locked = solve(spec, short, underdetermined="lock", bone_prior=0.0)
+    locked = solve(spec, short, SolveOptions(underdetermined="lock", bone_prior=0.0))
     assert set(locked.underdetermined) == {("arm_01", "l_wrist"), ("arm_03", "l_wrist")}
     j = locked.joints.index("l_wrist")
     assert locked.poses.angles[obs.scans.index("arm_01"), j] == 0.0
-    allowed = solve(spec, short, underdetermined="allow", bone_prior=0.0)
+    allowed = solve(spec, short, SolveOptions(underdetermined="allow", bone_prior=0.0))
     assert allowed.rms < 1e-8  # two markers still determine a single angle
 
 
@@ -458,7 +458,34 @@ def test_bad_observations_are_input_errors(spec, exact):
     with pytest.raises(InputError, match=r"observations\.positions"):
         solve(spec, replace(obs, positions=positions[:, :-1]))
     with pytest.raises(InputError, match=r"solve\.method"):
-        solve(spec, obs, method="newton")
+        SolveOptions(method="newton")
+
+
+@pytest.mark.parametrize("option", [{"robust": "l2"}, {"underdetermined": "guess"}, {"robust_scale": 0.0},
+                                    {"outlier_threshold": -0.01}, {"min_markers": 0}, {"bone_prior": -1.0},
+                                    {"prior_rounds": -1}, {"prior_decay": 0.0}, {"prior_tolerance": -1e-4},
+                                    {"mirror_weight": -1.0}, {"blend_smoothing": -0.1}, {"blend_radius": 0.0},
+                                    {"hold_tolerance": float("nan")}, {"max_iterations": 0}, {"max_seconds": 0.0}])
+def test_bad_solve_options_are_input_errors_naming_the_option(option):
+    (name, value), = option.items()
+    with pytest.raises(InputError, match=rf"solve\.{name}\b"):
+        SolveOptions(**{name: value})
+
+
+def test_the_solve_stage_means_its_options_and_stamps_its_fields():
+    """The stage's config: the solve it means (unknown marker models refused), and a provenance stamp of its four
+    fields (plus the skin model's form when blended), so rigs solved before stay current."""
+    from pipeline.stages.solve import SKIN_MODEL, SolveConfig
+
+    assert SolveConfig().options() == SolveOptions(robust="cauchy", underdetermined="allow", blended=True,
+                                                   hold_tolerance=0.003)
+    rigid = SolveConfig(method="lbfgsb", robust=None, markers="rigid", hold_mm=None)
+    assert rigid.options() == SolveOptions(method="lbfgsb", underdetermined="allow")
+    assert SolveConfig().as_dict() == {"method": "lm", "robust": "cauchy", "markers": "blended", "hold_mm": 3.0,
+                                       "skin": SKIN_MODEL}
+    assert rigid.as_dict() == {"method": "lbfgsb", "robust": None, "markers": "rigid", "hold_mm": None}
+    with pytest.raises(InputError, match=r"solve\.markers"):
+        SolveConfig(markers="soft").options()
 
 
 def test_solve_pose_with_fixed_kinematics(spec, exact, exact_solution):
@@ -597,7 +624,7 @@ def test_virtual_session_skin_markers(spec, session, capsys):
     spec_checked = load_skeleton(markers=joint_of)
     with pytest.raises(InputError, match=r"joint 'l_wrist': is free in data set '\w+' but fewer than 3 markers"):
         solve(spec_checked, obs)  # the hand is nearly hidden in a few scans
-    result = solve(spec_checked, obs, underdetermined="allow")
+    result = solve(spec_checked, obs, SolveOptions(underdetermined="allow"))
     rigid = _rigid_reference_fit(obs)
     assert result.converged
     # Markers ride on skin that slides and bulges (DQS skinning, muscle correctives, a twist spread
@@ -639,14 +666,14 @@ def held_solve(session) -> tuple[MarkerObservations, dict, object]:
     does it (Cauchy loss, rotations the markers do not need held at 3 mm)."""
     obs, centres = _session_observations(session, np.random.default_rng(0))
     checked = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
-    return obs, centres, solve(checked, obs, robust="cauchy", underdetermined="allow", hold_tolerance=0.003)
+    return obs, centres, solve(checked, obs, SolveOptions(robust="cauchy", underdetermined="allow",
+                                                          hold_tolerance=0.003))
 
 
 def test_virtual_session_twists_the_forearm_about_the_elbow(held_solve):
     """The virtual subject's forearm twists about its bone, through the elbow and the wrist. Rigid markers on skin that
-    takes a share of the twist put the solved axis off it (measured without the template's translation_spread: 17 mm
-    from the elbow's hinge, tilted 3.6 degrees, 17 mm from the true elbow centre); the spread's prior of 1 mm keeps the
-    axis on the hinge, and it then runs through both true centres."""
+    takes a share of the twist put the solved axis off it without the template's translation_spread; the spread's
+    prior of 1 mm keeps the axis on the hinge, and it then runs through both true centres (docs/solve-accuracy.md)."""
     _, centres, result = held_solve
     joints, frame = result.joints, result.frames[0]
     twist = joints.index("l_forearm")
@@ -659,9 +686,9 @@ def test_virtual_session_twists_the_forearm_about_the_elbow(held_solve):
         d = point - origin
         return float(np.linalg.norm(d - (d @ axis) * axis))
 
-    assert np.linalg.norm(hinge_offset) < 0.002  # measured 0.6 mm
-    assert off_axis(elbow) < 0.003 and off_axis(wrist) < 0.003  # 1.7 and 0.4 mm
-    assert np.degrees(np.arccos(abs(axis @ (wrist - elbow)) / np.linalg.norm(wrist - elbow))) < 1.5  # 0.5 degrees
+    assert np.linalg.norm(hinge_offset) < 0.002
+    assert off_axis(elbow) < 0.003 and off_axis(wrist) < 0.003
+    assert np.degrees(np.arccos(abs(axis @ (wrist - elbow)) / np.linalg.norm(wrist - elbow))) < 1.5
 
 
 # The virtual subject's pose parameters (truth.json) that turn each joint of the solve's skeleton.
@@ -677,7 +704,7 @@ def test_virtual_session_holds_what_the_subject_held_still(session, held_solve):
     obs, centres, result = held_solve
     poses = {s: p["pose"] for s, p in json.loads((session / "truth" / "truth.json").read_text())["scans"].items()}
     checked = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
-    free = solve(checked, obs, robust="cauchy", underdetermined="allow")
+    free = solve(checked, obs, SolveOptions(robust="cauchy", underdetermined="allow"))
     width = {}
     for hold, solved_with in ((None, free), (0.003, result)):
         frame = solved_with.frames[0]
@@ -690,10 +717,8 @@ def test_virtual_session_holds_what_the_subject_held_still(session, held_solve):
     still_clavicle = [s for s, d in zip(obs.scans, obs.datasets, strict=True) if d in ("arm", "shoulder")
                       and not any(poses[s][k] for k in TRUE_TURNS["l_clavicle"])]
     assert sorted(s for s, j in result.held if j == "l_clavicle") == sorted(still_clavicle)
-    # Measured: +4.4 mm with every rotation free (the still clavicle's turns), +2.4 mm with the holds. Before session
-    # 13 held the elbow twist's axis on its hinge: +5.0 and +2.2; before session 12 painted the clavicle markers for the
-    # torso scans too (their rigid fit there moves the girdle): +3.1 and +0.6. The stage's skin-blended solve of the
-    # same session's dots: +0.2 mm (docs/solve-accuracy.md).
+    # With every rotation free the still clavicle's turns widen the shoulders; the holds take most of that away
+    # (docs/solve-accuracy.md).
     assert abs(width[0.003]) < 0.003 and abs(width[0.003]) < 0.6 * abs(width[None]), width
 
 
@@ -703,7 +728,7 @@ def test_a_template_with_every_translation_fixed_solves(spec, exact):
     truth = exact.kinematics.bone_translations
     fixed = replace(spec, joints=tuple(replace(j, translation=tuple(float(x) for x in truth[i]), translation_fixed=True)
                                        if j.parent is not None else j for i, j in enumerate(spec.joints)))
-    result = solve(fixed, exact.observations, bone_prior=0.0)
+    result = solve(fixed, exact.observations, SolveOptions(bone_prior=0.0))
     assert result.rms < 1e-6
     np.testing.assert_allclose(result.kinematics.bone_translations, truth, rtol=0, atol=1e-12)
 
@@ -720,50 +745,49 @@ def test_a_weight_the_scans_leave_open_follows_its_neighbours(spec):
     obs = replace(obs, positions=positions)
     rest = {}
     for smoothing in (0.0, 1.0):
-        result = solve(spec, obs, blended=True, blend_smoothing=smoothing, blend_radius=0.5)
+        result = solve(spec, obs, SolveOptions(blended=True, blend_smoothing=smoothing, blend_radius=0.5))
         rest[smoothing] = result.local_markers.blend[forearm, 0]
-    # Measured: 0.53 against its neighbours' 0.30 without smoothing; 0.32 for all five with it.
     assert abs(rest[1.0][0] - np.median(rest[1.0][1:])) < 0.05, rest
     assert abs(rest[0.0][0] - np.median(rest[0.0][1:])) > 0.15, rest
 
 
 @pytest.mark.parametrize("loss", ["soft_l1", "huber", "cauchy", "arctan"])
 def test_robust_losses_derivatives_match_finite_differences(loss):
-    from pipeline.core.posesolve import _loss
+    from pipeline.core.solveproblem import robust_loss
 
     z = np.array([0.01, 0.3, 0.7, 1.5, 4.0, 12.0])  # both sides of huber's kink at 1, away from it
     h = 1e-6
-    _, d1, d2 = _loss(loss, z)
-    up, down = _loss(loss, z + h), _loss(loss, z - h)
+    _, d1, d2 = robust_loss(loss, z)
+    up, down = robust_loss(loss, z + h), robust_loss(loss, z - h)
     np.testing.assert_allclose(d1, (up[0] - down[0]) / (2 * h), rtol=1e-7)
     np.testing.assert_allclose(d2, (up[1] - down[1]) / (2 * h), rtol=1e-6, atol=1e-9)
 
 
 def test_loss_metric_carries_the_robust_losses_own_curvature():
-    from pipeline.core import posesolve as ps
+    from pipeline.core import solveproblem
 
     rng = np.random.default_rng(3)
     scale = 0.004
     r = rng.normal(0.0, scale, (2, 5, 3))  # squared distances over the scale squared from ~0 to ~10
     z = np.sum(r * r, axis=-1) / scale ** 2
-    _, d1, d2 = ps._loss("cauchy", z)
-    terms = ps._Terms(0.0, r, d1, 2.0 * z * d2 / d1, None, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 3)), None,
-                      np.zeros((0, 0)))
-    metric, scaled = ps._loss_metric(terms, exact_loss=True)
+    _, d1, d2 = solveproblem.robust_loss("cauchy", z)
+    terms = solveproblem.Terms(0.0, r, d1, 2.0 * z * d2 / d1, None, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 3)),
+                               None, np.zeros((0, 0)))
+    metric, scaled = solveproblem.loss_metric(terms, exact_loss=True)
     # The gradient of each marker's cost 0.5 f^2 rho(|r|^2 / f^2) with respect to r is rho' r, exactly.
     np.testing.assert_allclose(np.einsum("smji,smj->smi", metric, scaled), d1[..., None] * r, rtol=1e-12)
     # Its Hessian rho' I + 2 rho'' r r^T / f^2, wherever the curvature along r stays above the floor.
     outer = r[..., :, None] * r[..., None, :]
     hessian = d1[..., None, None] * np.eye(3) + 2.0 * d2[..., None, None] * outer / scale ** 2
-    kept = 1.0 + 2.0 * z * d2 / d1 >= ps.CURVATURE_FLOOR
+    kept = 1.0 + 2.0 * z * d2 / d1 >= solveproblem.CURVATURE_FLOOR
     assert kept.any() and (~kept).any()
     product = np.swapaxes(metric, -1, -2) @ metric
     np.testing.assert_allclose(product[kept], hessian[kept], atol=1e-12)
     # Past the floor, the curvature along r is the floor's, and across r it is still rho'.
     unit = r / np.linalg.norm(r, axis=-1, keepdims=True)
     along = np.einsum("smi,smij,smj->sm", unit, product, unit)
-    np.testing.assert_allclose(along[~kept], ps.CURVATURE_FLOOR * d1[~kept], rtol=1e-12)
+    np.testing.assert_allclose(along[~kept], solveproblem.CURVATURE_FLOOR * d1[~kept], rtol=1e-12)
     # Least squares, or the loss's weights held (IRLS): sqrt(rho') on every row.
-    held, held_scaled = ps._loss_metric(terms, exact_loss=False)
+    held, held_scaled = solveproblem.loss_metric(terms, exact_loss=False)
     np.testing.assert_allclose(held[..., 0, 0] ** 2, d1, rtol=1e-12)
     np.testing.assert_allclose(held_scaled, np.sqrt(d1)[..., None] * r, rtol=1e-12)

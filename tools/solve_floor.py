@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core.posesolve import MarkerObservations, solve
+from pipeline.core.posesolve import MarkerObservations, SolveOptions, solve
 from pipeline.core.rotations import matrix_to_quat
 from pipeline.core.skinning import dual_quaternion
 from pipeline.evaluate.solve import BONES, TRUE_CENTRES
@@ -129,8 +129,8 @@ def main() -> None:
     for variant in args.variants.split(","):
         obs, centres = observations(args.session, variant)
         spec = load_skeleton(markers=dict(zip(obs.labels, obs.joints, strict=True)))
-        floor = solve(pinned(spec, centres), obs, underdetermined="allow")
-        free = solve(spec, obs, underdetermined="allow")
+        floor = solve(pinned(spec, centres), obs, SolveOptions(underdetermined="allow"))
+        free = solve(spec, obs, SolveOptions(underdetermined="allow"))
         frame = {n: free.frames[0, j, :3, 3] for j, n in enumerate(free.joints)}
         bones = []
         for bone, (a, b, ta, tb) in BONES.items():

@@ -49,10 +49,10 @@ def prepared(work: Path, name: str) -> Path:
 
 
 def measured(folder: Path, robust: str | None, scale: float | None, hold: float | None = None) -> dict:
-    """The solve of ``folder``'s labelled markers with one loss (and ``hold``, the solve's ``hold_tolerance`` in
+    """The solve of ``folder``'s labelled markers with one loss (and ``hold``, ``SolveOptions.hold_tolerance`` in
     metres), against its truth (mm and %)."""
     from pipeline.asset import checked_layout
-    from pipeline.core.posesolve import solve
+    from pipeline.core.posesolve import SolveOptions, solve
     from pipeline.evaluate.solve import bone_errors
     from pipeline.evaluate.truth import scan_truth, truth_index
     from pipeline.session import load_session
@@ -62,7 +62,8 @@ def measured(folder: Path, robust: str | None, scale: float | None, hold: float 
     session = load_session(folder / "session")
     obs, _ = read_observations(session, checked_layout(folder / "asset", session.root))
     spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(obs.labels, obs.joints, strict=True)))
-    result = solve(spec, obs, robust=robust, robust_scale=scale, underdetermined="allow", hold_tolerance=hold)
+    result = solve(spec, obs, SolveOptions(robust=robust, robust_scale=scale, underdetermined="allow",
+                                           hold_tolerance=hold))
     truth_dir = folder / "session" / "truth"
     true = dict(zip(truth_index(truth_dir)["joint_names"], scan_truth(truth_dir, session.reference_scan)[
         "joint_centres"], strict=True))

@@ -130,7 +130,7 @@ def true_centre_floor(layout: AssetLayout, session: Session, truth_dir: Path, tr
     """
     import dataclasses
 
-    from pipeline.core.posesolve import solve, solve_pose, with_mirrored_twins
+    from pipeline.core.posesolve import SolveOptions, solve, solve_pose, with_mirrored_twins
     from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
     from pipeline.stages.solve import read_observations
 
@@ -151,7 +151,7 @@ def true_centre_floor(layout: AssetLayout, session: Session, truth_dir: Path, tr
             joint = dataclasses.replace(joint, translation=tuple(float(x) for x in t), translation_fixed=True)
         joints.append(joint)
     pinned = dataclasses.replace(spec, joints=tuple(joints))
-    result = solve(pinned, obs, robust=robust, underdetermined="allow", blended=blended)
+    result = solve(pinned, obs, SolveOptions(robust=robust, underdetermined="allow", blended=blended))
     local = with_mirrored_twins(result.local_markers, pinned)
     frames = _heldout_frames(truth_dir, truth_index(truth_dir), local.labels)
     fit = solve_pose(pinned, result.kinematics, local, frames)

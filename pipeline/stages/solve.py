@@ -9,7 +9,9 @@ SkelAnimation per scan, the local marker positions and the solve report.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +21,9 @@ from pipeline.errors import InputError
 from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
 from pipeline.specs.templates import joint_path
 
+if TYPE_CHECKING:
+    from pipeline.core.posesolve import SolveOptions
+
 NAME = "solve"
 MARKER_MODELS = ("blended", "rigid")
 SKIN_MODEL = "dual-quaternion:parent+children"
@@ -27,33 +32,39 @@ SKIN_MODEL = "dual-quaternion:parent+children"
 
 @dataclass(frozen=True)
 class SolveConfig:
-    """The solve stage's options (``posable solve --method --robust --markers --hold``)."""
+    """The solve stage's options (``posable solve --method --robust --markers --hold``), as the command line names
+    them; :meth:`options` is the solve they mean."""
 
     method: str = "lm"
     # Cauchy at the least-squares fit's RMS: skin that lags its bone in a scan's extreme pose weighs less, which
-    # moves the joint centres toward the true ones (docs/solve-accuracy.md, session 6).
+    # moves the joint centres toward the true ones (docs/solve-accuracy.md).
     robust: str | None = "cauchy"
     # "blended": the skeleton from rigid markers, then each marker's skin weights on its joint's parent and children
-    # and the template's skin_follows (dual-quaternion blending) with the skeleton held (docs/design.md, sessions 7
-    # and 8); "rigid": the paper's markers only.
+    # and the template's skin_follows (dual-quaternion blending) with the skeleton held, so IK follows the skin
+    # (docs/design.md); "rigid": the paper's markers only.
     markers: str = "blended"
     # Millimetres (None: off): while the skeleton is solved, each scan's rotations that its markers do not need are
     # held at the reference pose, where holding one adds less than this RMS over the markers it carries (about a
-    # degree at 15 cm). On six virtual morphs, holding a rotation the truth holds still adds up to 2.3 mm (the
-    # clavicle) to 9 mm (the elbow, its skin folding), holding one it turns 7 mm or more (docs/solve-accuracy.md,
-    # session 10).
+    # degree at 15 cm), so a still joint's turn does not stand in for the skin's lag (docs/solve-accuracy.md).
     hold_mm: float | None = 3.0
 
-    @property
-    def hold_tolerance(self) -> float | None:
-        """``hold_mm`` in metres, as :func:`~pipeline.core.posesolve.solve` takes it (None: off)."""
-        return None if self.hold_mm is None else self.hold_mm / 1000
+    def options(self) -> SolveOptions:
+        """The :class:`~pipeline.core.posesolve.SolveOptions` of this config. ``underdetermined="allow"``: a joint
+        with too few markers in a scan is still solved (damped toward its rigid fit), since locking it at zero breaks
+        scans where it is bent but nearly hidden (a bent elbow, the hand)."""
+        from pipeline.core.posesolve import SolveOptions
+
+        if self.markers not in MARKER_MODELS:
+            raise InputError("solve.markers", f"unknown marker model '{self.markers}' "
+                                              f"(known: {', '.join(MARKER_MODELS)})")
+        return SolveOptions(method=self.method, robust=self.robust, underdetermined="allow",
+                            blended=self.markers == "blended",
+                            hold_tolerance=None if self.hold_mm is None else self.hold_mm / 1000)
 
     def as_dict(self) -> dict:
-        # "skin" names the blended model's form, so a rig of an earlier form (session 7's one linear weight on the
-        # parent) is not taken for current.
+        # "skin" names the blended model's form, so a rig of another form is not taken for current.
         skin = {"skin": SKIN_MODEL} if self.markers == "blended" else {}
-        return {"method": self.method, "robust": self.robust, "markers": self.markers, "hold_mm": self.hold_mm, **skin}
+        return {**dataclasses.asdict(self), **skin}
 
 
 def loss_of(name: str | None) -> str | None:
@@ -118,7 +129,7 @@ def _blend_by_joint(local, spec) -> dict[str, dict[str, list[float]]]:
 def _asymmetry_mm(local: np.ndarray, pairs: tuple[tuple[int, int], ...]) -> float:
     """RMS distance (mm) between each paired marker's local position ``(M, 3)`` and its mirror's mirror image: how
     far from symmetric the solve left the pairs (0.0 without pairs)."""
-    from pipeline.core.posesolve import mirror_gaps
+    from pipeline.core.solveproblem import mirror_gaps
 
     if not pairs:
         return 0.0
@@ -153,13 +164,7 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
 
     obs, unused = observations(context)
     spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(obs.labels, obs.joints, strict=True)))
-    # "allow": a joint with too few markers in a scan is still solved (damped toward its rigid fit);
-    # locking it at zero breaks scans where it is bent but nearly hidden (a bent elbow, the hand).
-    if config.markers not in MARKER_MODELS:
-        raise InputError("solve.markers", f"unknown marker model '{config.markers}' "
-                                          f"(known: {', '.join(MARKER_MODELS)})")
-    result = solve(spec, obs, method=config.method, robust=config.robust, underdetermined="allow",
-                   blended=config.markers == "blended", hold_tolerance=config.hold_tolerance)
+    result = solve(spec, obs, config.options())
 
     names = list(spec.names)  # the solver's joint order: the template's, parents first
     parents = [names.index(j.parent) if j.parent else -1 for j in spec.joints]
