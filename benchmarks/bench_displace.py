@@ -136,7 +136,7 @@ def bench_rays(asset: Path) -> dict[str, Any]:
     session = load_session(Path(json.loads(layout.record.read_text())["session"]))
     scan = next((s.name for s in session.scans if s.dataset == "arm"), session.reference_scan)
     cage = read_cage(layout.cage_layer)
-    frames = read_skeleton(layout.skeleton_layer)["scans"][scan]["frames"]
+    frames = read_skeleton(layout.skeleton_layer).poses[scan].frames
     sub = Subdivision(np.full(len(cage.faces), 4), cage.faces.ravel(), len(cage.points))
     posed = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, frames)
     origins, normals, _ = sub.limit(posed, cage.atlas_level)
@@ -206,7 +206,7 @@ def bench_fill(asset: Path) -> dict[str, Any]:
     sub = cage_subdivision(cage.faces, len(cage.points))
     fields = []
     for scan in [s.name for s in session.scans][:FILL_SCANS]:
-        posed = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, rig["scans"][scan]["frames"])
+        posed = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, rig.poses[scan].frames)
         origins, normals, _ = sub.limit(posed, level)
         vertices, triangles, _, _ = read_scan_layer(layout.scan_layer(scan))
         d, _ = cast_displacements(origins, normals, vertices, triangles, default_max_distance(sub, posed, level))

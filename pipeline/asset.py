@@ -3,7 +3,7 @@
 This module is the only place that knows where things live inside an asset (ARCHITECTURE §1)::
 
     asset/
-    ├─ posable.json              which session the asset is built from
+    ├─ posable.json              which session the asset is built from; each stage's wall-clock timings
     ├─ scans/<scan>.usdc         ingest
     ├─ scans/<scan>.markers.usda markers (sublayers the scan)
     ├─ rig/skeleton.usda         solve
@@ -316,6 +316,56 @@ def read_asset_record(layout: AssetLayout) -> dict[str, Any]:
     if record.get("format") != ASSET_FORMAT or not isinstance(record.get("session"), str):
         raise InputError(layout.record, f"unsupported asset record (format {record.get('format')!r})")
     return record
+
+
+TIMINGS = "timings"
+"""``posable.json``'s key of each stage's wall-clock figures (:func:`record_timings`)."""
+
+
+def _wall_clock(details: Any) -> dict[str, Any]:
+    """The figures of a stage report's ``details`` named ``seconds`` or ``*_seconds``, nested as they are there."""
+    out: dict[str, Any] = {}
+    for key, value in (details.items() if isinstance(details, Mapping) else ()):
+        if isinstance(value, Mapping):
+            if inner := _wall_clock(value):
+                out[str(key)] = inner
+        elif (key == "seconds" or str(key).endswith("_seconds")) and isinstance(value, int | float) \
+                and not isinstance(value, bool):
+            out[str(key)] = round(float(value), 3)
+    return out
+
+
+def record_timings(layout: AssetLayout, stage: str, seconds: float, details: Mapping[str, Any] | None = None
+                   ) -> None:
+    """Record a stage run's wall-clock figures in ``posable.json`` (``timings.<stage>``): ``seconds``, its wall time,
+    and ``details``, the figures of its report's details that :func:`_wall_clock` picks (the solve's minimiser
+    time, each displaced scan's). The layers carry no such figure, so one session built twice gives the same
+    layers; only this record differs. Called under the asset lock (:func:`pipeline.build.build`)."""
+    record = read_asset_record(layout)
+    timings = record.get(TIMINGS)
+    timings = dict(timings) if isinstance(timings, Mapping) else {}
+    entry: dict[str, Any] = {"seconds": round(float(seconds), 3)}
+    if inner := _wall_clock(details):
+        entry["details"] = inner
+    timings[stage] = entry
+    record[TIMINGS] = timings
+    write_text_atomically(layout.record, json.dumps(record, indent=2, sort_keys=True) + "\n")
+
+
+def recorded_seconds(layout: AssetLayout, stage: str, detail: str | None = None) -> float | None:
+    """The wall time ``posable.json`` records for ``stage``'s last run (:func:`record_timings`), or with ``detail``
+    the figure of that name in its report's details (``recorded_seconds(layout, "solve", "seconds")``: the
+    solve's minimiser time); None when not recorded (an asset built before timings were, a stage run outside
+    :func:`pipeline.build.build`) or the record is unreadable."""
+    try:
+        timings = read_asset_record(layout).get(TIMINGS)
+    except InputError:
+        return None
+    entry = timings.get(stage) if isinstance(timings, Mapping) else None
+    if isinstance(entry, Mapping) and detail is not None:
+        entry = entry.get("details")
+    value = entry.get(detail or "seconds") if isinstance(entry, Mapping) else None
+    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
 
 
 def open_asset(root: str | os.PathLike[str]) -> tuple[AssetLayout, Path]:

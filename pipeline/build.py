@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.asset import AssetLayout, asset_lock, checked_layout, init_asset
+from pipeline.asset import AssetLayout, asset_lock, checked_layout, init_asset, record_timings
 from pipeline.executor import Executor, make_executor
 from pipeline.session import Session, load_session
 
@@ -34,7 +34,11 @@ class StageContext:
 
 @dataclass(frozen=True)
 class StageReport:
-    """What a stage did: ``status`` is ``ran`` or ``skipped``; ``summary`` one human line."""
+    """What a stage did: ``status`` is ``ran`` or ``skipped``; ``summary`` one human line; ``seconds`` its wall time.
+
+    Wall-clock figures (``seconds``, and those in ``details`` named ``seconds`` or ``*_seconds``, such as the solve's
+    minimiser time) stay here and in ``posable.json`` (:func:`pipeline.asset.record_timings`), never in a layer.
+    """
 
     stage: str
     status: str
@@ -75,4 +79,10 @@ def build(session_dir: Path, asset_dir: Path, workers: int | str | None = 1, wai
     # files must never meet another run's live one.
     with asset_lock(layout, wait=wait, holder=holder):
         context = StageContext(init_asset(layout.root, session.root), session, make_executor(workers))
-        return [run_stage(name, context, configs.get(name)) for name in stages]
+        reports = []
+        for name in stages:
+            report = run_stage(name, context, configs.get(name))
+            if report.status == "ran":  # wall-clock figures go to posable.json, never into a layer
+                record_timings(context.layout, name, report.seconds, report.details)
+            reports.append(report)
+        return reports

@@ -196,34 +196,35 @@ def _held_summary(held: list[str]) -> str:
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
+    from pipeline.asset import recorded_seconds
     from pipeline.stages import solve
     from pipeline.usd.skeleton import read_skeleton
 
     config = solve.SolveConfig(method=args.method, robust=solve.loss_of(args.robust), markers=args.markers,
                                hold_mm=args.hold or None)
     layout, _ = _run_one_stage(args, "solve", config)
-    rig = read_skeleton(layout.skeleton_layer)["report"]
-    table = Table(title=f"solve ({rig.get('method')}, robust {rig.get('robust')}, {rig.get('markers', 'rigid')} "
-                        "markers)")
+    report = read_skeleton(layout.skeleton_layer).report
+    table = Table(title=f"solve ({report.method}, robust {report.robust}, {report.markers} markers)")
     for column in ("scan", "residual RMS (mm)"):
         table.add_column(column)
-    for scan, value in rig.get("residual_scan_mm", {}).items():
+    for scan, value in report.residual_scan_mm.items():
         table.add_row(scan, f"{value:.2f}")
     console.print(table)
-    console.print(f"overall RMS {rig.get('rms_mm', float('nan')):.2f} mm, {rig.get('iterations')} iterations, "
-                  f"{rig.get('seconds', 0):.1f} s; outliers: {', '.join(rig.get('outliers', [])) or 'none'}; "
-                  f"unused markers: {', '.join(rig.get('unused_markers', [])) or 'none'}")
-    if rig.get("held"):
+    seconds = recorded_seconds(layout, "solve", "seconds")  # posable.json: the layer holds no wall time
+    console.print(f"overall RMS {report.rms_mm:.2f} mm, {report.iterations} iterations, "
+                  f"{'?' if seconds is None else f'{seconds:.1f}'} s; "
+                  f"outliers: {', '.join(report.outliers) or 'none'}; "
+                  f"unused markers: {', '.join(report.unused_markers) or 'none'}")
+    if report.held:
         console.print(f"held at the reference pose while the skeleton was solved (the markers did not need them, "
-                      f"{rig.get('hold_mm', 0):g} mm): "
-                      f"{_held_summary(rig['held'])}")
-    blend = rig.get("blend_by_joint", {})
-    if blend:
+                      f"{report.hold_mm:g} mm): "
+                      f"{_held_summary(report.held)}")
+    if report.blend_by_joint:
         console.print("skin blend weights on the next joints, median (largest): " + ", ".join(
-            f"{j} -> {k} {v[0]:.2f} ({v[1]:.2f})" for j, shares in blend.items() for k, v in dict(shares).items()))
-    if rig.get("mirror_pairs"):
-        console.print(f"mirror pairs: {rig['mirror_pairs']}, "
-                      f"asymmetry RMS {rig.get('mirror_asymmetry_mm', 0.0):.2f} mm")
+            f"{j} -> {k} {v[0]:.2f} ({v[1]:.2f})" for j, shares in report.blend_by_joint.items()
+            for k, v in shares.items()))
+    if report.mirror_pairs:
+        console.print(f"mirror pairs: {report.mirror_pairs}, asymmetry RMS {report.mirror_asymmetry_mm:.2f} mm")
     return 0
 
 

@@ -1,18 +1,20 @@
 """Comparing asset folders file by file: what the reliability and determinism tests share.
 
-Two runs of a stage on the same inputs must write the same bytes, apart from named provenance fields that measure
-the run itself (:data:`PROVENANCE_FIELDS`). Everything else is compared byte for byte; the lock file (a holder's
-pid while a run holds it) is the only file left out.
+Two runs of a stage on the same inputs must write the same bytes, apart from the named fields of ``posable.json``
+that measure the run itself (:data:`RUN_FIELDS`: the stages' wall-clock timings; no layer or texture holds any).
+Everything else is compared byte for byte; the lock file (a holder's pid while a run holds it) is the only file
+left out.
 """
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
-PROVENANCE_FIELDS: dict[str, tuple[str, ...]] = {"rig/skeleton.usda": ("seconds",)}
-"""Per file (relative to the asset), the ``double`` fields that may differ between identical runs: the solve
-report's wall time. Each must occur exactly once in its file, so a skip never hides more than it names."""
+RUN_FIELDS: dict[str, tuple[str, ...]] = {"posable.json": ("timings",)}
+"""Per JSON file (relative to the asset), the top-level keys that may differ between identical runs: the stages'
+wall-clock timings (:func:`pipeline.asset.record_timings`). Layers and textures have none: they are compared whole."""
 LOCK = ".posable.lock"
 TEMP_MARK = ".tmp-"
 STAGE_OUTPUTS: tuple[tuple[str, str], ...] = (
@@ -27,16 +29,14 @@ STAGE_OUTPUTS: tuple[tuple[str, str], ...] = (
 STAGES = tuple(stage for stage, _ in STAGE_OUTPUTS)
 
 
-def _field(name: str) -> re.Pattern[bytes]:
-    return re.compile(rb"(double " + re.escape(name).encode() + rb" = )[^\s]+")
-
-
 def normalised(rel: str, data: bytes) -> bytes:
-    """``data`` with the provenance fields of ``rel`` (:data:`PROVENANCE_FIELDS`) replaced by a placeholder."""
-    for name in PROVENANCE_FIELDS.get(rel, ()):
-        data, count = _field(name).subn(rb"\1<run-dependent>", data)
-        assert count == 1, f"{rel}: expected one '{name}' field to skip, found {count}"
-    return data
+    """``data`` without the run's own fields of ``rel`` (:data:`RUN_FIELDS`), written as the pipeline writes JSON."""
+    if rel not in RUN_FIELDS:
+        return data
+    record = json.loads(data)
+    for name in RUN_FIELDS[rel]:
+        record.pop(name, None)
+    return (json.dumps(record, indent=2, sort_keys=True) + "\n").encode()
 
 
 def stage_of(rel: str) -> str | None:

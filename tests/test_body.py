@@ -508,7 +508,7 @@ def write_asset(root, data: BodyData) -> None:
     from pipeline.asset import AssetLayout
     from pipeline.formats.exr import DEFAULT_GUTTER, AtlasLayout, AtlasMeta, face_corner_st, write_atlas
     from pipeline.usd.cage import cage_stage
-    from pipeline.usd.skeleton import skeleton_stage
+    from pipeline.usd.skeleton import Rig, ScanPose, SolveReport, skeleton_stage
 
     layout = AssetLayout(root)
     names = list(data.joint_names)
@@ -519,9 +519,11 @@ def write_asset(root, data: BodyData) -> None:
     poses = Poses(np.stack([e.base_translation for e in data.examples]),
                   np.stack([e.rotations for e in data.examples]), np.stack([e.angles for e in data.examples]))
     frames = kinematic_frames(parents, data.kinematics, poses)
-    rig = skeleton_stage(paths, list(parents), scans, 0, frames, data.kinematics.bone_translations,
-                         data.kinematics.axes, poses.base_translation, poses.rotations, poses.angles, [], [],
-                         np.zeros((0, 3)), {"underdetermined": ["arm_1:l_wrist", "shoulder_0:l_wrist"]})
+    report = SolveReport(underdetermined=("arm_1:l_wrist", "shoulder_0:l_wrist"))
+    rig = skeleton_stage(Rig(tuple(paths), data.kinematics.bone_translations, data.kinematics.axes, (), (),
+                             np.zeros((0, 3)), report,
+                             {scan: ScanPose(frames[s], poses.base_translation[s], poses.rotations[s], poses.angles[s])
+                              for s, scan in enumerate(scans)}, scans[0]))
     layout.skeleton_layer.parent.mkdir(parents=True)
     rig.GetRootLayer().Export(str(layout.skeleton_layer))
     st = face_corner_st(AtlasLayout(len(data.cage_faces), ATLAS_LEVEL, DEFAULT_GUTTER))

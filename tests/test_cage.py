@@ -105,28 +105,28 @@ def test_rig_markers_reproduce_the_solve_residual(built, rig):
 
     session = load_session(built / "session")
     obs, _ = read_observations(session, checked_layout(built / "asset", session.root))
-    names = [p.rsplit("/", 1)[-1] for p in rig["joint_paths"]]
-    blend, skin_joints = rig["marker_blend"], rig["marker_skin_joints"]
-    assert rig["report"]["markers"] == "blended" and blend.shape == (len(rig["marker_labels"]), 3)
+    names = list(rig.joint_names)
+    blend, skin_joints = rig.marker_blend, rig.marker_skin_joints
+    assert rig.report.markers == "blended" and blend.shape == (len(rig.marker_labels), 3)
     assert blend.min() >= 0.0 and blend.sum(axis=1).max() <= 1.0 and blend.max() > 0.05
-    index = {label: m for m, label in enumerate(rig["marker_labels"])}
+    index = {label: m for m, label in enumerate(rig.marker_labels)}
     rows = [index[label] for label in obs.labels]
     # Each marker's skin weights over all joints (its own gets the rest), and its point in the reference pose.
     weights = np.zeros((len(rows), len(names)))
     for i, r in enumerate(rows):
-        weights[i, names.index(rig["marker_joints"][r])] = 1.0 - blend[r].sum()
+        weights[i, names.index(rig.marker_joints[r])] = 1.0 - blend[r].sum()
         for name, w in zip(skin_joints[r], blend[r], strict=True):
             weights[i, names.index(name)] += w
-    bind = rig["bind"]
-    joint = [names.index(rig["marker_joints"][r]) for r in rows]
-    rest = np.einsum("mij,mj->mi", bind[joint, :3, :3], rig["local_markers"][rows]) + bind[joint, :3, 3]
+    bind = rig.bind
+    joint = [names.index(rig.marker_joints[r]) for r in rows]
+    rest = np.einsum("mij,mj->mi", bind[joint, :3, :3], rig.local_markers[rows]) + bind[joint, :3, 3]
     squares = []
     for s, scan in enumerate(obs.scans):
-        motion = rig["scans"][scan]["frames"] @ np.linalg.inv(bind)  # (J, 4, 4): reference pose -> this scan
+        motion = rig.poses[scan].frames @ np.linalg.inv(bind)  # (J, 4, 4): reference pose -> this scan
         posed = dual_quaternion(rest, sp.csr_array(weights), matrix_to_quat(motion[:, :3, :3]), motion[:, :3, 3])
         seen = np.isfinite(obs.positions[s, :, 0])
         squares += list(np.sum((posed[seen] - obs.positions[s, seen]) ** 2, axis=1))
-    assert np.sqrt(np.mean(squares)) * 1000 == pytest.approx(rig["report"]["rms_mm"], rel=1e-6)
+    assert np.sqrt(np.mean(squares)) * 1000 == pytest.approx(rig.report.rms_mm, rel=1e-6)
 
 
 def _subdivision(faces, n):
@@ -134,7 +134,7 @@ def _subdivision(faces, n):
 
 
 def _all_poses(cage, rig):
-    poses = {scan: pose["frames"] for scan, pose in rig["scans"].items()}
+    poses = {scan: pose.frames for scan, pose in rig.poses.items()}
     poses.update({name: pose_frames(cage.joint_paths, cage.bind, r) for name, r in EXTREME_POSES.items()})
     return poses
 
@@ -276,10 +276,10 @@ def _frame_blend_posing(cage, frames):
 
 
 def test_posed_cage_equals_usdskel_bake_in_every_pose(built, cage, rig):
-    scans = list(rig["scans"])
+    scans = list(rig.scans)
     extreme = [pose_frames(cage.joint_paths, cage.bind, r) for r in EXTREME_POSES.values()]
     baked = _bake(built / "asset" / "template" / "cage.usda", scans, extreme, cage.joint_paths)
-    frames = [rig["scans"][s]["frames"] for s in scans] + extreme
+    frames = [rig.poses[s].frames for s in scans] + extreme
     ours = [posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, f) for f in frames]
     worst = max(np.abs(b - o).max() for b, o in zip(baked, ours, strict=True))
     print(f"posed cage vs UsdSkel.BakeSkinning over {len(frames)} poses: max {worst:.2e} m")

@@ -166,9 +166,10 @@ def test_an_edited_body_is_an_asset_of_its_own(asset: Path) -> None:
     run_stage("compose", context, config)
     folder = asset / "edits" / "short_arms"
     assert [f for f in validate_asset(folder / "asset.usda") if f.severity == "error"] == []
-    names = [p.rsplit("/", 1)[-1] for p in read_skeleton(layout.skeleton_layer)["joint_paths"]]
-    before = read_skeleton(layout.skeleton_layer)["bone_translations"][names.index("l_wrist")]
-    after = read_skeleton(folder / "rig" / "skeleton.usda")["bone_translations"][names.index("l_wrist")]
+    source, edited = read_skeleton(layout.skeleton_layer), read_skeleton(folder / "rig" / "skeleton.usda")
+    wrist = source.joint_names.index("l_wrist")
+    before, after = source.bone_translations[wrist], edited.bone_translations[wrist]
+    assert edited.report.edited and edited.scans == (edited.reference,) and edited.marker_map == source.marker_map
     np.testing.assert_allclose(np.linalg.norm(after), np.linalg.norm(before) - 0.06, atol=1e-9)
     body = PosableBody.load(asset, edits={"forearm_length": -0.06}, girth=1.2)
     np.testing.assert_array_equal(_render_points(_open(folder / "asset.usda", "reach")),

@@ -1,7 +1,8 @@
 """Two complete builds of one session, compose included, give the same bytes (docs/reliability.md, "Determinism").
 
-Every layer and texture is compared byte for byte, ``posable.json`` included, apart from the provenance fields that
-``tests/assetfiles.py`` names and skips (``PROVENANCE_FIELDS``: the solve's measured wall time). The second build
+Every layer and texture is compared byte for byte, the solve's included (it holds no wall time), and
+``posable.json`` apart from the fields that ``tests/assetfiles.py`` names and skips (``RUN_FIELDS``: the stages'
+wall-clock timings). The second build
 differs in everything that must not matter: it runs through the command line in another process, with another hash
 seed, time zone and locale, from another working directory with relative paths, and with two worker processes
 instead of none.
@@ -15,7 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from assetfiles import PROVENANCE_FIELDS, asset_files, differences
+from assetfiles import RUN_FIELDS, asset_files, differences
 
 SCANS = ("arm_05", "shoulder_03", "torso_04")
 
@@ -44,7 +45,7 @@ def test_two_builds_are_byte_identical(builds) -> None:
     a, b = (asset_files(p) for p in builds)
     assert any(rel.endswith(".usda") for rel in a) and any(rel.endswith(".usdc") for rel in a)
     assert {rel.rsplit("/", 1)[0] for rel in a if rel.endswith(".exr")} == {"displacement", "poses"}
-    assert "asset.usda" in a and set(PROVENANCE_FIELDS) <= set(a)
+    assert "asset.usda" in a and set(RUN_FIELDS) <= set(a)
     assert differences(a, b) == []
 
 

@@ -42,7 +42,7 @@ def _jobs(layout: AssetLayout, session):
     cage = read_cage(layout.cage_layer)
     rig = read_skeleton(layout.skeleton_layer)
     return [DisplaceJob(s.name, s.dataset, layout.scan_layer(s.name), Path("unused.exr"), cage.points, cage.faces,
-                        cage.joint_indices, cage.joint_weights, cage.bind, rig["scans"][s.name]["frames"], {},
+                        cage.joint_indices, cage.joint_weights, cage.bind, rig.poses[s.name].frames, {},
                         cage.atlas_gutter, DisplaceConfig(level=cage.atlas_level)) for s in session.scans]
 
 

@@ -105,17 +105,14 @@ def read_body_data(asset_dir: str | Path) -> BodyData:
             raise InputError(path, f"missing: run the {stage} stage first")
     rig = read_skeleton(layout.skeleton_layer)
     cage = read_cage(layout.cage_layer)
-    paths = list(rig["joint_paths"])
-    names = tuple(p.rsplit("/", 1)[-1] for p in paths)
-    parents = np.array([paths.index(p.rsplit("/", 1)[0]) if "/" in p else -1 for p in paths], dtype=np.int64)
-    if tuple(cage.joint_paths) != tuple(paths):
+    if tuple(cage.joint_paths) != rig.joint_paths:
         raise InputError(layout.cage_layer, "the cage is bound to other joints than rig/skeleton.usda has")
     sub = Subdivision(np.full(len(cage.faces), 4), cage.faces.ravel(), len(cage.points))
     grids = sub.face_grids(cage.atlas_level)
     examples = []
     for entry in read_examples(layout):
         scan = entry["scan"]
-        if scan not in rig["scans"]:
+        if scan not in rig.poses:
             raise InputError(layout.skeleton_layer, f"no solved pose for example '{scan}'")
         disp, _, meta = read_atlas(layout.root / entry["texture"])
         if meta.level != cage.atlas_level or disp.shape[0] != len(cage.faces):
@@ -124,29 +121,24 @@ def read_body_data(asset_dir: str | Path) -> BodyData:
                                                              f"{len(cage.faces)} faces)")
         d = np.zeros(sub.vertex_count(cage.atlas_level))
         d[grids] = disp
-        solved = rig["scans"][scan]
-        examples.append(Example(scan, entry["dataset"], quat_canonical(solved["rotations"]),
-                                np.asarray(solved["angles"], dtype=np.float64), d,
-                                np.asarray(solved["base_translation"], dtype=np.float64)))
+        solved = rig.poses[scan]
+        examples.append(Example(scan, entry["dataset"], quat_canonical(solved.rotations), solved.angles, d,
+                                solved.base_translation))
     refs = [e.scan for e in examples if e.dataset == REFERENCE_DATASET]
     if len(refs) != 1:
         raise InputError(layout.examples_layer, f"expected one example of data set '{REFERENCE_DATASET}' (the "
                                                 f"reference scan), got {len(refs)}")
-    ref = rig["scans"][refs[0]]
-    reference_pose = Poses(ref["base_translation"][None], quat_canonical(ref["rotations"])[None],
-                           np.asarray(ref["angles"], dtype=np.float64)[None])
+    ref = rig.poses[refs[0]]
+    reference_pose = Poses(ref.base_translation[None], quat_canonical(ref.rotations)[None], ref.angles[None])
     return BodyData(
-        joint_names=names, parents=parents,
-        kinematics=Kinematics(np.asarray(rig["bone_translations"], dtype=np.float64),
-                              np.asarray(rig["axes"], dtype=np.float64)),
+        joint_names=rig.joint_names, parents=rig.parents, kinematics=rig.kinematics,
         bind=np.asarray(cage.bind, dtype=np.float64), reference_pose=reference_pose,
         cage_points=cage.points, cage_faces=cage.faces, joint_indices=cage.joint_indices,
         joint_weights=cage.joint_weights, point_mirror=cage.point_mirror, face_mirror=cage.face_mirror,
         face_datasets=cage.face_datasets, point_names=cage.point_names, atlas_level=cage.atlas_level,
-        examples=tuple(examples), marker_labels=tuple(rig["marker_labels"]),
-        marker_joints=tuple(rig["marker_joints"]),
-        local_markers=np.asarray(rig["local_markers"], dtype=np.float64), marker_blend=rig["marker_blend"],
-        underdetermined=underdetermined_pairs(rig["report"].get("underdetermined", ())))
+        examples=tuple(examples), marker_labels=rig.marker_labels, marker_joints=rig.marker_joints,
+        local_markers=rig.local_markers, marker_blend=rig.marker_blend,
+        underdetermined=underdetermined_pairs(rig.report.underdetermined))
 
 
 def underdetermined_pairs(entries: Any) -> tuple[tuple[str, str], ...]:

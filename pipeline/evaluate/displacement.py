@@ -165,7 +165,7 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
         per_example[scan.name] = (errors, ex["measured"])
         level = ex["level"]
     excluded = undetermined_examples({s.name: s.dataset for s in session.scans},
-                                     underdetermined_pairs(rig["report"].get("underdetermined", ())))
+                                     underdetermined_pairs(rig.report.underdetermined))
     if level is None:
         return summarise(per_example, excluded=excluded)
     body = PosableBody.load(layout.root)

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.asset import AssetLayout
+from pipeline.asset import AssetLayout, recorded_seconds
 from pipeline.errors import InputError
 from pipeline.evaluate.truth import heldout_truth, mocap_marker_labels, scan_truth, truth_index
 from pipeline.session import Session
@@ -48,10 +48,10 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
     ``bones`` per bone (solved, true, error, mm); ``heldout_ik_rms_mm``: RMS distance between the
     true markers of each held-out pose and the markers of the pose IK finds for them (fixed
     kinematics); ``residual_dataset_mm`` per data set; ``floor`` (:func:`true_centre_floor`) and
-    ``residual_vs_floor``, the residual over the floor's; ``seconds``, ``method``.
+    ``residual_vs_floor``, the residual over the floor's; ``seconds``: the solve's minimiser time as
+    ``posable.json`` records it (NaN when it does not), ``method``.
     """
-    from pipeline.core.kinematics import Kinematics
-    from pipeline.core.posesolve import LocalMarkers, solve_pose
+    from pipeline.core.posesolve import solve_pose
     from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
     from pipeline.usd.skeleton import read_skeleton
 
@@ -59,36 +59,36 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path) -> dict[str,
         raise InputError(layout.skeleton_layer, "missing: run the solve stage first")
     rig = read_skeleton(layout.skeleton_layer)
     index = truth_index(truth_dir)
-    names = [p.rsplit("/", 1)[-1] for p in rig["joint_paths"]]
-    solved = {n: rig["bind"][j][:3, 3] for j, n in enumerate(names)}
+    names = rig.joint_names
+    solved = {n: rig.bind[j][:3, 3] for j, n in enumerate(names)}
     truth = scan_truth(truth_dir, session.reference_scan)
     true_joint = dict(zip(index["joint_names"], truth["joint_centres"], strict=True))
     bones = bone_errors(solved, true_joint)
     errors = [b["error_mm"] for b in bones.values()]
 
-    spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(rig["marker_labels"], rig["marker_joints"], strict=True)))
-    kinematics = Kinematics(rig["bone_translations"], rig["axes"])
-    local = LocalMarkers(tuple(rig["marker_labels"]), tuple(rig["marker_joints"]), rig["local_markers"],
-                         rig["marker_blend"])
+    spec = load_skeleton(SKELETON_TEMPLATE, rig.marker_map)
+    kinematics = rig.kinematics
+    local = rig.markers
     frames = _heldout_frames(truth_dir, index, local.labels)
     fit = solve_pose(spec, kinematics, local, frames)
-    report = rig["report"]
+    report = rig.report
     floor = true_centre_floor(layout, session, truth_dir, true_joint,
                               dict(zip(names, kinematics.bone_translations, strict=True)),
-                              dict(zip(names, kinematics.axes, strict=True)), loss_of(report.get("robust")),
-                              blended=report.get("markers") == "blended")
+                              dict(zip(names, kinematics.axes, strict=True)), loss_of(report.robust),
+                              blended=report.markers == "blended")
+    seconds = recorded_seconds(layout, "solve", "seconds")  # posable.json: the layer holds no wall time
     return {
-        "residual_rms_mm": float(report.get("rms_mm", np.nan)),
-        "residual_dataset_mm": {k: float(v) for k, v in report.get("residual_dataset_mm", {}).items()},
+        "residual_rms_mm": report.rms_mm,
+        "residual_dataset_mm": dict(report.residual_dataset_mm),
         "bone_length_error_mm": {"mean": float(np.mean(errors)), "max": float(np.max(errors))},
         "bone_length_error_pct": {"max": float(max(b["error_pct"] for b in bones.values()))},
         "bones": bones,
         "heldout_ik_rms_mm": float(np.sqrt(np.mean(fit.residual**2)) * 1000),
         "heldout_poses": len(frames),
         "floor": floor,
-        "residual_vs_floor": float(report.get("rms_mm", np.nan)) / floor["residual_rms_mm"],
-        "seconds": float(report.get("seconds", np.nan)),
-        "method": str(report.get("method", "")),
+        "residual_vs_floor": report.rms_mm / floor["residual_rms_mm"],
+        "seconds": float(np.nan if seconds is None else seconds),
+        "method": report.method,
     }
 
 

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.core.kinematics import Kinematics, Poses
+from pipeline.core.kinematics import Poses
 from pipeline.errors import InputError
 from pipeline.motion.retarget import RetargetMap, TargetSkeleton, load_retarget
 from pipeline.motion.retarget import retarget as retarget_poses
@@ -48,26 +48,21 @@ class Rig(TargetSkeleton):
 
 def load_rig(skeleton_layer: str | os.PathLike[str]) -> Rig:
     """The solved rig of an asset (``rig/skeleton.usda``, :func:`pipeline.usd.skeleton.read_skeleton`)."""
-    from pipeline.core.posesolve import LocalMarkers
     from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
     from pipeline.usd.skeleton import read_skeleton
 
     path = Path(skeleton_layer)
     if not path.is_file():
         raise InputError(path, "missing: run the solve stage first")
-    rig = read_skeleton(path)
-    spec = load_skeleton(SKELETON_TEMPLATE, dict(zip(rig["marker_labels"], rig["marker_joints"], strict=True)))
-    names = tuple(p.rsplit("/", 1)[-1] for p in rig["joint_paths"])
+    solved = read_skeleton(path)
+    spec = load_skeleton(SKELETON_TEMPLATE, solved.marker_map)
+    names = solved.joint_names
     if names != spec.names:
         raise InputError(path, f"the rig's joints ({', '.join(names)}) are not the skeleton template's "
                                f"({', '.join(spec.names)})")
     parents = np.array([-1 if j.parent is None else names.index(j.parent) for j in spec.joints], dtype=np.int64)
-    return Rig(names, parents, tuple(j.kind for j in spec.joints),
-               Kinematics(np.asarray(rig["bone_translations"], dtype=np.float64),
-                          np.asarray(rig["axes"], dtype=np.float64)),
-               np.asarray(rig["bind"][0][:3, 3], dtype=np.float64), spec,
-               LocalMarkers(tuple(rig["marker_labels"]), tuple(rig["marker_joints"]),
-                            np.asarray(rig["local_markers"], dtype=np.float64), rig["marker_blend"]))
+    return Rig(names, parents, tuple(j.kind for j in spec.joints), solved.kinematics, solved.bind[0][:3, 3].copy(),
+               spec, solved.markers)
 
 
 @dataclass(frozen=True)

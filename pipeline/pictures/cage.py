@@ -92,10 +92,10 @@ def cage_picture(asset_dir: str | Path, scan: str, view: str = "front", width: i
         if not path.is_file():
             raise InputError(path, f"missing: run the {stage} stage first")
     cage = read_cage(layout.cage_layer)
-    poses = read_skeleton(layout.skeleton_layer)["scans"]
+    poses = read_skeleton(layout.skeleton_layer).poses
     if scan not in poses:
         raise InputError(layout.skeleton_layer, f"no solved pose for scan '{scan}'")
-    points = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, poses[scan]["frames"])
+    points = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, poses[scan].frames)
     scan_points, scan_faces, scan_colours, _ = read_scan_layer(layout.scan_layer(scan))
 
     subdivision = Subdivision(np.full(len(cage.faces), 4), cage.faces.ravel(), len(points))

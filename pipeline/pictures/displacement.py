@@ -96,7 +96,7 @@ def example_surface(asset_dir: str | Path, scan: str) -> dict[str, np.ndarray]:
         if not path.is_file():
             raise InputError(path, f"missing: run the {stage} stage first")
     cage = read_cage(layout.cage_layer)
-    poses = read_skeleton(layout.skeleton_layer)["scans"]
+    poses = read_skeleton(layout.skeleton_layer).poses
     if scan not in poses:
         raise InputError(layout.skeleton_layer, f"no solved pose for scan '{scan}'")
     d_grids, c_grids, meta = read_atlas(layout.displacement_texture(scan))
@@ -110,7 +110,7 @@ def example_surface(asset_dir: str | Path, scan: str) -> dict[str, np.ndarray]:
     covered = np.zeros(n, dtype=bool)
     d[grids.ravel()] = d_grids.ravel()
     covered[grids.ravel()] = c_grids.ravel() > 0.5
-    points = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, poses[scan]["frames"])
+    points = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, poses[scan].frames)
     positions, normals, quads = subdivision.limit(points, meta.level)
     normals = np.nan_to_num(normals)
     triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])

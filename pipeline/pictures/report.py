@@ -35,7 +35,14 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
-from pipeline.asset import AssetLayout, open_asset, read_asset_record, read_layer_stamp, write_text_atomically
+from pipeline.asset import (
+    AssetLayout,
+    open_asset,
+    read_asset_record,
+    read_layer_stamp,
+    recorded_seconds,
+    write_text_atomically,
+)
 from pipeline.errors import InputError
 
 log = logging.getLogger("posable.report")
@@ -491,32 +498,30 @@ def _solve(ctx: _Context) -> str:
     layout = ctx.layout
     if not layout.skeleton_layer.is_file():
         return not_run("the solve stage (posable solve ASSET)")
-    report = read_skeleton(layout.skeleton_layer)["report"]
+    report = read_skeleton(layout.skeleton_layer).report
     datasets = {s.name: s.dataset for s in ctx.session.scans} if ctx.session is not None else {}
     head = table(("solve", ""), [
-        ("minimiser", f"{report.get('method', '?')} (robust loss: {report.get('robust', 'none')})"),
-        ("marker model", str(report.get("markers", "rigid"))),
-        ("mirror pairs (asymmetry RMS, mm)",
-         f"{report.get('mirror_pairs', 0)} ({_num(report.get('mirror_asymmetry_mm', 0.0))})"),
-        ("residual RMS (mm)", _num(report.get("rms_mm"))),
-        ("iterations", report.get("iterations", "-")), ("converged", _num(report.get("converged"))),
-        ("seconds", _num(report.get("seconds"), 1)),
-        ("outliers", len(list(report.get("outliers", [])))),
-        ("joints underdetermined in a scan", len(list(report.get("underdetermined", [])))),
-        ("rotations held for the skeleton (tolerance, mm)",
-         f"{len(list(report.get('held', [])))} ({_num(report.get('hold_mm', 0.0))})"),
-        ("markers not used", ", ".join(report.get("unused_markers", [])) or "none"),
+        ("minimiser", f"{report.method or '?'} (robust loss: {report.robust})"),
+        ("marker model", report.markers),
+        ("mirror pairs (asymmetry RMS, mm)", f"{report.mirror_pairs} ({_num(report.mirror_asymmetry_mm)})"),
+        ("residual RMS (mm)", _num(report.rms_mm)),
+        ("iterations", report.iterations), ("converged", _num(report.converged)),
+        ("seconds", _num(recorded_seconds(layout, "solve", "seconds"), 1)),  # posable.json: not in the layer
+        ("outliers", len(report.outliers)),
+        ("joints underdetermined in a scan", len(report.underdetermined)),
+        ("rotations held for the skeleton (tolerance, mm)", f"{len(report.held)} ({_num(report.hold_mm)})"),
+        ("markers not used", ", ".join(report.unused_markers) or "none"),
     ], numeric=(False, False))
     parts = ['<div class="tables">', head, _truth_rows(ctx, "solve")]
-    per_set = dict(report.get("residual_dataset_mm", {}))
+    per_set = dict(report.residual_dataset_mm)
     if per_set:
         parts.append(table(("data set", "residual RMS (mm)"), [(k, _num(v)) for k, v in per_set.items()],
                            "residual per data set"))
-    blend = dict(report.get("blend_by_joint", {}))
+    blend = report.blend_by_joint
     if blend:
         parts.append(table(("joint", "follows", "median", "largest"),
                            [(j, k, _num(v[0]), _num(v[1])) for j, shares in blend.items()
-                            for k, v in dict(shares).items()], "skin blend weights on the next joints",
+                            for k, v in shares.items()], "skin blend weights on the next joints",
                            numeric=(False, False, True, True)))
     bones = ctx.metrics.get("solve", {}).get("bones", {})
     if bones:
@@ -524,8 +529,8 @@ def _solve(ctx: _Context) -> str:
                            [(b, _num(v["solved_mm"], 1), _num(v["true_mm"], 1), _num(v["error_mm"]),
                              _num(v["error_pct"])) for b, v in bones.items()], "bone lengths against the truth"))
     parts.append("</div>")
-    per_scan = dict(report.get("residual_scan_mm", {}))
-    outliers, under, held = (_by_scan(report.get(key, [])) for key in ("outliers", "underdetermined", "held"))
+    per_scan = dict(report.residual_scan_mm)
+    outliers, under, held = (_by_scan(entries) for entries in (report.outliers, report.underdetermined, report.held))
     parts.append(table(("scan", "data set", "residual RMS (mm)", "outliers (label:distance)", "underdetermined",
                         "held for the skeleton"),
                        [(s, datasets.get(s, ""), _num(v), ", ".join(outliers.get(s, [])),

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import struct
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -136,16 +136,16 @@ def _local_transforms(frames: np.ndarray, parents: np.ndarray) -> np.ndarray:
 def _write_edited_rig(source: AssetLayout, folder: Path, body: Any, prov: Provenance) -> None:
     """``rig/skeleton.usda`` and ``template/cage.usda`` of an edited body, under ``folder``."""
     from pipeline.usd.cage import cage_stage, read_cage
-    from pipeline.usd.skeleton import read_skeleton, skeleton_stage
+    from pipeline.usd.skeleton import ScanPose, SolveReport, read_skeleton, skeleton_stage
 
     rig = read_skeleton(source.skeleton_layer)
     cage = read_cage(source.cage_layer)
     rest = body.rest_pose()
-    frames = body.frames(rest)
-    stage = skeleton_stage(rig["joint_paths"], list(body.data.parents), [body.reference], 0, frames,
-                           body.kinematics.bone_translations, body.kinematics.axes, rest.base_translation,
-                           rest.rotations, rest.angles, rig["marker_labels"], rig["marker_joints"],
-                           rig["local_markers"], {"edited": True}, rig["marker_blend"], rig["marker_skin_joints"])
+    pose = ScanPose(body.frames(rest)[0], rest.base_translation[0], rest.rotations[0], rest.angles[0])
+    # The edited kinematics, the reference pose alone (its rest pose), the source rig's markers; no solve report.
+    stage = skeleton_stage(replace(rig, bone_translations=body.kinematics.bone_translations,
+                                   axes=body.kinematics.axes, report=SolveReport(edited=True),
+                                   poses={body.reference: pose}, reference=body.reference))
     edited = AssetLayout(folder)
     save_stage_atomically(stage, edited.skeleton_layer, prov)
     layer = cage_stage(body.cage_points, cage.faces, cage.joint_indices, cage.joint_weights, cage.st,

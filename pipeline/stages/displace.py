@@ -32,7 +32,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -40,6 +40,9 @@ from pipeline.asset import AssetLayout, Provenance, file_digest, layer_identity,
 from pipeline.build import StageContext, StageReport
 from pipeline.errors import InputError
 from pipeline.executor import failures
+
+if TYPE_CHECKING:
+    from pipeline.usd.skeleton import Rig
 
 NAME = "displace"
 EXAMPLES_PRIM = "/Examples"
@@ -240,13 +243,13 @@ def run(context: StageContext, config: DisplaceConfig | None = None) -> StageRep
     rig = read_skeleton(layout.skeleton_layer)
     jobs = []
     for scan, texture in zip(context.session.scans, textures, strict=True):
-        if scan.name not in rig["scans"]:
+        if scan.name not in rig.poses:
             raise InputError(layout.skeleton_layer, f"no solved pose for scan '{scan.name}': rerun the solve stage")
-        solved = rig["scans"][scan.name]
-        pose = {path: [round(float(x), 9) for x in q] for path, q in zip(rig["joint_paths"], solved["rotations"],
+        solved = rig.poses[scan.name]
+        pose = {path: [round(float(x), 9) for x in q] for path, q in zip(rig.joint_paths, solved.rotations,
                                                                          strict=True)}
         jobs.append(DisplaceJob(scan.name, scan.dataset, layout.scan_layer(scan.name), texture, cage.points,
-                                cage.faces, cage.joint_indices, cage.joint_weights, cage.bind, solved["frames"],
+                                cage.faces, cage.joint_indices, cage.joint_weights, cage.bind, solved.frames,
                                 pose, cage.atlas_gutter, config))
     outcomes = context.executor.map(_displace_one, jobs, label=f"displace {len(jobs)} scans")
     if errors := failures(outcomes):
@@ -295,7 +298,7 @@ def atlas_samples(grids: np.ndarray, displacement: np.ndarray, coverage: np.ndar
     return d, measured
 
 
-def example_samples(layout: AssetLayout, scan: str, cage: Any = None, rig: dict[str, Any] | None = None
+def example_samples(layout: AssetLayout, scan: str, cage: Any = None, rig: Rig | None = None
                     ) -> dict[str, Any]:
     """One example read back onto its posed template at the atlas level.
 
@@ -316,7 +319,7 @@ def example_samples(layout: AssetLayout, scan: str, cage: Any = None, rig: dict[
             raise InputError(path, f"missing: run the {stage} stage first")
     cage = cage if cage is not None else read_cage(layout.cage_layer)
     rig = rig if rig is not None else read_skeleton(layout.skeleton_layer)
-    if scan not in rig["scans"]:
+    if scan not in rig.poses:
         raise InputError(layout.skeleton_layer, f"no solved pose for scan '{scan}'")
     d_grids, c_grids, meta = read_atlas(texture)
     subdivision = cage_subdivision(cage.faces, len(cage.points))
@@ -325,7 +328,7 @@ def example_samples(layout: AssetLayout, scan: str, cage: Any = None, rig: dict[
         d, measured = atlas_samples(grids, d_grids, c_grids, subdivision.vertex_count(meta.level))
     except ValueError as err:
         raise InputError(texture, f"{err} (level {meta.level})") from None
-    points = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, rig["scans"][scan]["frames"])
+    points = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, rig.poses[scan].frames)
     positions, normals, faces = subdivision.limit(points, meta.level)
     return {"positions": positions, "normals": normals, "faces": faces, "displacement": d, "measured": measured,
             "level": meta.level}

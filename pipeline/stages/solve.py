@@ -151,7 +151,7 @@ def _provenance(context: StageContext, config: SolveConfig) -> Provenance:
 
 def run(context: StageContext, config: SolveConfig | None = None) -> StageReport:
     from pipeline.core.posesolve import skin_joints, solve, with_mirrored_twins
-    from pipeline.usd.skeleton import skeleton_stage
+    from pipeline.usd.skeleton import Rig, ScanPose, SolveReport, skeleton_stage
 
     config = config or SolveConfig()
     layout = context.layout
@@ -167,7 +167,6 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
     result = solve(spec, obs, config.options())
 
     names = list(spec.names)  # the solver's joint order: the template's, parents first
-    parents = [names.index(j.parent) if j.parent else -1 for j in spec.joints]
     report = {
         "method": result.method, "robust": result.robust or "none", "markers": config.markers,
         "robust_scale_mm": float(result.robust_scale * 1000) if result.robust_scale is not None else 0.0,
@@ -189,11 +188,14 @@ def run(context: StageContext, config: SolveConfig | None = None) -> StageReport
     # The rig carries the unscanned side's markers too, mirrored, for motion capture (docs/design.md).
     local = with_mirrored_twins(result.local_markers, spec)
     report["mirrored_twins"] = len(local.labels) - len(result.local_markers.labels)
-    stage = skeleton_stage(
-        [joint_path(spec.joints, n) for n in names], parents, result.scans, obs.reference, result.frames,
-        result.kinematics.bone_translations, result.kinematics.axes, result.poses.base_translation,
-        result.poses.rotations, result.poses.angles, local.labels, local.joints, local.positions, report, local.blend,
-        None if local.blend is None else skin_joints(spec, local.joints))
+    poses = {scan: ScanPose(result.frames[s], result.poses.base_translation[s], result.poses.rotations[s],
+                            result.poses.angles[s]) for s, scan in enumerate(result.scans)}
+    # The layer leaves out the report's wall time (SolveReport.from_mapping): it stays in this stage's report.
+    rig = Rig(tuple(joint_path(spec.joints, n) for n in names), result.kinematics.bone_translations,
+              result.kinematics.axes, local.labels, local.joints, local.positions,
+              SolveReport.from_mapping(report, strict=True), poses, result.scans[obs.reference], local.blend,
+              None if local.blend is None else skin_joints(spec, local.joints))
+    stage = skeleton_stage(rig)
     save_stage_atomically(stage, layout.skeleton_layer, prov)
     return StageReport(NAME, "ran", f"{len(result.scans)} scans, {len(obs.labels)} markers: residual RMS "
                                     f"{result.rms * 1000:.2f} mm, {result.iterations} iterations, "

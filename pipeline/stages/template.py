@@ -42,9 +42,10 @@ The report gives the shift of the limit surface at the control vertices and the 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -62,6 +63,9 @@ from pipeline.errors import InputError
 from pipeline.executor import failures
 from pipeline.formats.exr import DEFAULT_GUTTER
 from pipeline.specs.cage import CAGE_TEMPLATE, CageSpec, bind_rings, boundary_edges, load_cage
+
+if TYPE_CHECKING:
+    from pipeline.usd.skeleton import Rig
 
 NAME = "template"
 
@@ -102,7 +106,7 @@ class TemplateConfig:
                 "refit_ramp_rings": self.refit_ramp_rings, "refit_min_measured": self.refit_min_measured}
 
 
-def fit_template(spec: CageSpec, joint_paths: list[str], bind: np.ndarray, scan_vertices: np.ndarray,
+def fit_template(spec: CageSpec, joint_paths: Sequence[str], bind: np.ndarray, scan_vertices: np.ndarray,
                  scan_triangles: np.ndarray, config: TemplateConfig) -> tuple[np.ndarray, dict[str, Any]]:
     """Bind-pose control points ``(N, 3)`` fitted to the reference scan, and a report (distances in mm).
 
@@ -208,14 +212,14 @@ def refit_template(subdivision: Any, points: np.ndarray, casts: list[dict[str, A
 
 
 def _refit_jobs(context: StageContext, points: np.ndarray, faces: np.ndarray, joint_indices: np.ndarray,
-                joint_weights: np.ndarray, rig: dict[str, Any], config: TemplateConfig) -> list[RefitJob]:
+                joint_weights: np.ndarray, rig: Rig, config: TemplateConfig) -> list[RefitJob]:
     layout = context.layout
     jobs = []
     for scan in context.session.scans:
-        if scan.name not in rig["scans"]:
+        if scan.name not in rig.poses:
             raise InputError(layout.skeleton_layer, f"no solved pose for scan '{scan.name}': rerun the solve stage")
         jobs.append(RefitJob(scan.name, layout.scan_layer(scan.name), points, faces, joint_indices, joint_weights,
-                             rig["bind"], rig["scans"][scan.name]["frames"], config.refit_level,
+                             rig.bind, rig.poses[scan.name].frames, config.refit_level,
                              config.refit_max_distance_fraction, config.refit_ramp_rings))
     return jobs
 
@@ -268,8 +272,8 @@ def run(context: StageContext, config: TemplateConfig | None = None) -> StageRep
     spec = load_cage()
     rig = read_skeleton(layout.skeleton_layer)
     vertices, triangles, _, _ = read_scan_layer(layout.scan_layer(reference))
-    fitted, report = fit_template(spec, rig["joint_paths"], rig["bind"], vertices, triangles, config)
-    joint_indices, joint_weights = spec.influences(rig["joint_paths"])
+    fitted, report = fit_template(spec, rig.joint_paths, rig.bind, vertices, triangles, config)
+    joint_indices, joint_weights = spec.influences(rig.joint_paths)
     points = fitted
     report["refit"] = bool(config.refit)
     if config.refit:
