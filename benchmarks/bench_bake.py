@@ -41,7 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 def quick_assets(work: Path) -> dict[int, Path]:
     """The quick session's asset composed at level 5 (``work/quick/asset``, shared with bench_posespace) and a copy
     re-templated at level 4 (``work/quick4/asset``), built where missing."""
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.stages.template import TemplateConfig
     from pipeline.synth.session import synthesize
 

@@ -55,7 +55,7 @@ def _flat_layer(asset: Path, target: Path, variants: list[str]) -> None:
 
 def run(work: Path) -> dict:
     from pipeline.asset import open_asset
-    from pipeline.build import StageContext, run_stage
+    from pipeline.builder import StageContext, run_stage
     from pipeline.executor import make_executor
     from pipeline.session import load_session
 

@@ -15,8 +15,8 @@ Figures, each with its baseline run in the same process:
   the posed template to one scan (two rays a sample, Embree with float64 re-intersection), the process pinned to
   one CPU; baseline a naive numpy Moeller-Trumbore caster (every ray against every triangle) on a subset of the
   rays, checked to give the same distances; ``ratio_vs_naive``. ``plain_cast_rays_per_second``: the same cast done
-  plainly (a robust scene, the rays in the level-5 vertex order, the ``-n`` ray to the full distance: session 4's
-  cast), checked to give the same field, and ``ratio_vs_plain_cast``: what the ray order, the non-robust scene and
+  plainly (a robust scene, the rays in the level-5 vertex order, the ``-n`` ray to the full
+  distance), checked to give the same field, and ``ratio_vs_plain_cast``: what the ray order, the non-robust scene and
   the closest-hit cut buy. ``embree_only_rays_per_second``: Embree's traversal alone on the cast's rays in its order,
   both at full length (the binding's ceiling without the cut), and ``share_of_embree_only`` the share of the cast's
   time it takes.
@@ -49,7 +49,7 @@ FILL_SCANS = 4
 
 def _prepare(work: Path) -> tuple[Path, str]:
     """A built asset (up to the template stage) and where it came from."""
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.synth.session import synthesize
 
     stages = ("ingest", "markers", "solve", "template")
@@ -235,7 +235,7 @@ def bench_fill(asset: Path) -> dict[str, Any]:
 
 def bench_stage(asset: Path) -> dict[str, Any]:
     from pipeline.asset import AssetLayout
-    from pipeline.build import StageContext
+    from pipeline.builder import StageContext
     from pipeline.executor import ProcessExecutor, SerialExecutor
     from pipeline.session import load_session
     from pipeline.stages import displace

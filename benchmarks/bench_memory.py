@@ -48,7 +48,7 @@ def peak_mib():  # VmHWM: this process's own peak; ru_maxrss would carry the par
 _BUILD = _PEAK + """
 import json, sys, time
 from pathlib import Path
-from pipeline.build import STAGE_MODULES, build
+from pipeline.builder import STAGE_MODULES, build
 session, asset = Path(sys.argv[1]), Path(sys.argv[2])
 peaks, started = {}, time.perf_counter()
 for stage in STAGE_MODULES:  # as one `posable build`: one process, the stages in order
@@ -70,7 +70,7 @@ _FLOOR = _PEAK + """
 import json
 import numpy, scipy.optimize, scipy.sparse, OpenImageIO, numba
 from pxr import Usd, UsdGeom, UsdSkel
-import pipeline.stages.bake, pipeline.body.model, pipeline.build, pipeline.cli
+import pipeline.stages.bake, pipeline.body.model, pipeline.builder, pipeline.cli
 from pipeline.stages import ingest, markers, solve, template, displace, compose
 print(json.dumps({"peak_mib": peak_mib()}))
 """

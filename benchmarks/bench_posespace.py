@@ -46,7 +46,7 @@ def find_asset(work: Path) -> Path:
     """A built asset under ``work``, or the quick session built into ``work/quick/asset``."""
     for examples in sorted(Path(work).glob("*/asset/examples.usda")):
         return examples.parent
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.synth.session import synthesize
 
     session, asset = Path(work) / "quick" / "session", Path(work) / "quick" / "asset"

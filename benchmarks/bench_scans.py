@@ -54,7 +54,7 @@ def bench_synth(work: Path) -> dict:
 
 
 def bench_scans(work: Path) -> dict:
-    from pipeline.build import build
+    from pipeline.builder import build
 
     session = work / "paper_serial"
     out = {}

@@ -1,6 +1,7 @@
 """The asset folder: its layout, atomic writes, provenance stamps and the build lock.
 
-This module is the only place that knows where things live inside an asset (ARCHITECTURE §1)::
+This module is the only place that knows where things live inside an asset
+(docs/design.md, "Stages and the asset folder")::
 
     asset/
     ├─ posable.json              which session the asset is built from; each stage's wall-clock timings
@@ -340,7 +341,7 @@ def record_timings(layout: AssetLayout, stage: str, seconds: float, details: Map
     """Record a stage run's wall-clock figures in ``posable.json`` (``timings.<stage>``): ``seconds``, its wall time,
     and ``details``, the figures of its report's details that :func:`_wall_clock` picks (the solve's minimiser
     time, each displaced scan's). The layers carry no such figure, so one session built twice gives the same
-    layers; only this record differs. Called under the asset lock (:func:`pipeline.build.build`)."""
+    layers; only this record differs. Called under the asset lock (:func:`pipeline.builder.build`)."""
     record = read_asset_record(layout)
     timings = record.get(TIMINGS)
     timings = dict(timings) if isinstance(timings, Mapping) else {}
@@ -356,7 +357,7 @@ def recorded_seconds(layout: AssetLayout, stage: str, detail: str | None = None)
     """The wall time ``posable.json`` records for ``stage``'s last run (:func:`record_timings`), or with ``detail``
     the figure of that name in its report's details (``recorded_seconds(layout, "solve", "seconds")``: the
     solve's minimiser time); None when not recorded (an asset built before timings were, a stage run outside
-    :func:`pipeline.build.build`) or the record is unreadable."""
+    :func:`pipeline.builder.build`) or the record is unreadable."""
     try:
         timings = read_asset_record(layout).get(TIMINGS)
     except InputError:

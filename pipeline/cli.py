@@ -7,6 +7,7 @@ wrong, no traceback), 3 the asset is busy with another posable run.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
 import time
@@ -94,7 +95,7 @@ def _executor(args: argparse.Namespace):
 
 
 def cmd_build(args: argparse.Namespace) -> int:
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.executor import close_executor
 
     executor = _executor(args)
@@ -109,7 +110,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 def _run_one_stage(args: argparse.Namespace, stage: str, config=None):
     from pipeline.asset import open_asset
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.executor import close_executor
 
     layout, session_dir = open_asset(args.asset)
@@ -231,14 +232,10 @@ def cmd_solve(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import json
 
-    from pipeline.asset import open_asset, write_text_atomically
-    from pipeline.evaluate import evaluate, metrics_table
-    from pipeline.session import load_session
+    from pipeline.asset import write_text_atomically
+    from pipeline.metrics import evaluate, metrics_table
 
-    layout, session_dir = open_asset(args.asset)
-    session = load_session(session_dir)
-    truth = Path(args.truth) if args.truth else session.truth_dir
-    result = evaluate(layout, session, truth)
+    result = evaluate(args.asset, args.truth)
     if args.json:
         write_text_atomically(args.json, json.dumps(result, indent=2, sort_keys=True) + "\n")
     console.print(metrics_table(result))
@@ -359,14 +356,45 @@ def cmd_demo(args: argparse.Namespace) -> int:
 # parser
 
 
+class _Choices(Sequence[str]):
+    """An option's choices read from the module that owns them, imported only when argparse first needs them (to
+    check a value or to print help), so a command that does not use the option never loads that module."""
+
+    def __init__(self, module: str, name: str, extra: tuple[str, ...] = ()) -> None:
+        self._module, self._name, self._extra = module, name, extra
+        self._values: tuple[str, ...] | None = None
+
+    def _all(self) -> tuple[str, ...]:
+        if self._values is None:
+            self._values = (*getattr(importlib.import_module(self._module), self._name), *self._extra)
+        return self._values
+
+    def __getitem__(self, index):  # type: ignore[override]
+        return self._all()[index]
+
+    def __len__(self) -> int:
+        return len(self._all())
+
+
 def build_parser() -> argparse.ArgumentParser:
+    # Choices and defaults are read from the modules that own them (light ones: no kernels are imported here).
+    from pipeline.body import METHODS
+    from pipeline.body.edits import BONES
+    from pipeline.stages.bake import DEFAULT_CHUNK, BakeOptions
+    from pipeline.stages.compose import ComposeConfig
+    from pipeline.stages.solve import MARKER_MODELS, SolveConfig
+    from pipeline.synth.presets import DEFAULT_PRESET, PRESETS
+
+    compose, solve = ComposeConfig(), SolveConfig()
     parser = argparse.ArgumentParser(
         prog="posable",
         description="Range scans of a person in many poses -> a posable USD digital double "
                     "(Allen, Curless, Popovic 2002).",
     )
     parser.add_argument("--version", action="version", version=f"posable {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="log at INFO on stderr: each stage's start and end (status, seconds, summary), "
+                             "each per-scan or per-chunk item as it finishes, and the Dask cluster's own log")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, handler: Handler, help_text: str) -> argparse.ArgumentParser:
@@ -389,8 +417,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("synth", cmd_synth, "Write a virtual scanning session (scans, markers, labels, ground truth).")
     p.add_argument("session", metavar="SESSION", help="folder to write the session into")
-    p.add_argument("--preset", choices=("quick", "paper"), default="quick",
-                   help="quick: ~30 scans at coarse pitch; paper: Table 1's 96 scans at 5 x 2 mm")
+    p.add_argument("--preset", choices=tuple(PRESETS), default=DEFAULT_PRESET,
+                   help=f"quick: ~30 scans at coarse pitch; paper: Table 1's 96 scans at 5 x 2 mm "
+                        f"(default {DEFAULT_PRESET})")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     p.add_argument("--morph", default="", metavar="K=V,...",
                    help="body shape, MakeHuman macros in [0, 1], e.g. muscle=0.8,weight=0.3")
@@ -415,18 +444,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("solve", cmd_solve, "Solve the skeleton, per-scan poses and local marker positions (paper section 3).")
     p.add_argument("asset", metavar="ASSET")
-    p.add_argument("--method", choices=("lm", "lbfgsb"), default="lm",
-                   help="lm: sparse Levenberg-Marquardt (default); lbfgsb: the paper's L-BFGS-B")
-    p.add_argument("--robust", choices=("cauchy", "soft_l1", "huber", "arctan", "none"), default="cauchy",
-                   help="the loss on each marker's distance, at the least-squares fit's RMS (default cauchy: "
-                        "skin that lags its bone and mislabelled markers weigh less); none: plain least squares")
-    p.add_argument("--markers", choices=("blended", "rigid"), default="blended",
-                   help="blended (default): once the skeleton is solved with rigid markers, each marker's skin "
-                        "weights on its joint's parent and children too (dual-quaternion blending), for IK that "
-                        "follows the skin; rigid: the paper's markers")
-    p.add_argument("--hold", type=_millimetres_or_off, default=3.0, metavar="MM",
-                   help="hold each scan's rotations that its markers do not need at the reference pose: those whose "
-                        "hold adds less than MM RMS at the markers they carry (default 3; 0: every rotation free)")
+    p.add_argument("--method", choices=_Choices("pipeline.core.posesolve", "METHODS"), default=solve.method,
+                   help=f"lm: sparse Levenberg-Marquardt; lbfgsb: the paper's L-BFGS-B; lbfgsb-fd: L-BFGS-B on "
+                        f"finite differences (slow, a baseline); default {solve.method}")
+    p.add_argument("--robust", choices=_Choices("pipeline.core.posesolve", "ROBUST_LOSSES", extra=("none",)),
+                   default=solve.robust or "none",
+                   help=f"the loss on each marker's distance, at the least-squares fit's RMS (default "
+                        f"{solve.robust or 'none'}: skin that lags its bone and mislabelled markers weigh less); "
+                        "none: plain least squares")
+    p.add_argument("--markers", choices=MARKER_MODELS, default=solve.markers,
+                   help=f"blended: once the skeleton is solved with rigid markers, each marker's skin weights on its "
+                        f"joint's parent and children too (dual-quaternion blending), for IK that follows the skin; "
+                        f"rigid: the paper's markers (default {solve.markers})")
+    p.add_argument("--hold", type=_millimetres_or_off, default=solve.hold_mm or 0.0, metavar="MM",
+                   help=f"hold each scan's rotations that its markers do not need at the reference pose: those whose "
+                        f"hold adds less than MM RMS at the markers they carry (default {solve.hold_mm or 0:g}; 0: "
+                        f"every rotation free)")
     p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")
 
     p = add("evaluate", cmd_evaluate, "Measure an asset against a virtual session's ground truth.")
@@ -441,8 +474,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--take", required=True, metavar="NAME", help="the take's name: asset/anim/NAME/")
     p.add_argument("--frames", metavar="A-B",
                    help="bake only frames A-B, as one chunk (one farm task), and do not stitch")
-    p.add_argument("--chunk", type=int, default=None, metavar="N",
-                   help="frames per chunk layer (default 25; with --frames, the whole range is one chunk)")
+    p.add_argument("--chunk", type=int, default=BakeOptions.chunk, metavar="N",
+                   help=f"frames per chunk layer (default {DEFAULT_CHUNK}; with --frames, the whole range is one "
+                        "chunk)")
     p.add_argument("--stitch", action="store_true",
                    help="bake nothing: stitch the chunks that exist into value clips and the shot, or exit 2 "
                         "naming the missing frame ranges")
@@ -484,13 +518,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("compose", cmd_compose, "Compose the delivered USD asset: pose variants baked by k-NN blending "
                                     "(asset.usda, payload.usdc, poses/).")
     p.add_argument("asset", metavar="ASSET")
-    p.add_argument("--method", choices=("knn", "nearest", "rbf", "static", "template"), default="knn",
-                   help="the pose-space model that bakes every variant (default knn, the paper's)")
-    p.add_argument("-k", type=int, default=8, help="neighbours of the k-NN weights (eq. 5; default 8)")
-    p.add_argument("--selection", default="reference", help="the pose variant the asset selects (default reference)")
+    p.add_argument("--method", choices=METHODS, default=compose.method,
+                   help=f"the pose-space model that bakes every variant (default {compose.method}, the paper's)")
+    p.add_argument("-k", type=int, default=compose.k, help=f"neighbours of the k-NN weights (eq. 5; default "
+                                                           f"{compose.k})")
+    p.add_argument("--selection", default=compose.selection,
+                   help=f"the pose variant the asset selects (default {compose.selection})")
     p.add_argument("--edit", action="append", default=[], metavar="KEY=VALUE",
-                   help="an edited body (paper Fig. 8): BONE_length=METRES added (upper_arm, forearm, clavicle, "
-                        "hand, spine) or girth=FACTOR; repeatable; needs --as")
+                   help=f"an edited body (paper Fig. 8): BONE_length=METRES added ({', '.join(BONES)}) or "
+                        "girth=FACTOR; repeatable; needs --as")
     p.add_argument("--as", dest="as_name", metavar="NAME", help="write the edited body to ASSET/edits/NAME/")
     p.add_argument("--usdz", action="store_true", help="also package the asset as a .usdz (variants kept)")
     p.add_argument("--wait", action="store_true", help="wait for another run on the same asset")

@@ -17,10 +17,10 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.asset import open_asset, write_text_atomically
-from pipeline.build import build
-from pipeline.evaluate import evaluate, metrics_table
+from pipeline.builder import build
 from pipeline.executor import make_executor
 from pipeline.formats.images import write_png
+from pipeline.metrics import measure, metrics_table
 from pipeline.pictures.body import body_pictures
 from pipeline.pictures.cage import cage_picture
 from pipeline.pictures.displacement import displacement_pictures
@@ -71,7 +71,7 @@ def run_demo(out: Path, workers: int | str | None = "auto", console: Console | N
     step = time.perf_counter()
     console.rule("[bold]evaluate against the truth")
     layout, _ = open_asset(asset)
-    metrics = evaluate(layout, load_session(session), session / "truth")
+    metrics = measure(layout, load_session(session), session / "truth")
     write_text_atomically(out / "metrics.json", json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     timings.add_row("evaluate", "metrics.json", f"{time.perf_counter() - step:.1f}")
 

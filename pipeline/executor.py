@@ -7,8 +7,8 @@ fails alone and the others still finish; any other exception is an internal erro
 re-raised. A progress bar shows items done when the output is a terminal (``weights``: how
 many units each item counts for, e.g. the frames of a bake chunk).
 
-:class:`DaskExecutor` (ARCHITECTURE §8) runs the items as tasks of a ``distributed`` cluster:
-a ``LocalCluster`` of worker processes that listens on 127.0.0.1 only and has no dashboard
+:class:`DaskExecutor` (docs/design.md, "Scale: executors and Dask") runs the items as tasks of a
+``distributed`` cluster: a ``LocalCluster`` of worker processes that listens on 127.0.0.1 only and has no dashboard
 (a Dask scheduler runs whatever its clients send), or an existing scheduler at
 ``tcp://host:port``. A worker lost mid-item is the scheduler's to handle: the item is run again
 on another worker (up to ``distributed.scheduler.allowed-failures`` times), so ``fn`` must be
@@ -18,6 +18,7 @@ safe to rerun (posable's writes are atomic). The workers must see the same file 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import logging
 import multiprocessing
 import os
 import re
@@ -34,6 +35,7 @@ from pipeline.errors import InputError
 
 T = TypeVar("T")
 R = TypeVar("R")
+_LOG = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,14 @@ def progress_bar(label: str, total: int) -> Progress:
     return progress
 
 
+def _logged(label: str, done: int, total: int, outcome: Outcome[Any, Any]) -> None:
+    """Log one finished item at INFO (``posable -v``): which of how many, and its error if it had one."""
+    if outcome.ok:
+        _LOG.info("%s: item %d of %d done", label, done, total)
+    else:
+        _LOG.info("%s: item %d of %d refused: %s", label, done, total, outcome.error)
+
+
 def _guarded(fn: Callable[[T], R], item: T) -> Outcome[T, R]:
     try:
         return Outcome(item, value=fn(item))
@@ -94,6 +104,7 @@ class SerialExecutor:
         with progress_bar(label, sum(units)) as progress:
             for item, unit in zip(items, units, strict=True):
                 out.append(_guarded(fn, item))
+                _logged(label, len(out), len(items), out[-1])
                 progress.advance(progress.task_ids[0], unit)
         return out
 
@@ -103,7 +114,7 @@ _CONTEXT = multiprocessing.get_context("forkserver")
 
 
 def _one_blas_thread() -> None:
-    """Worker initialiser: one BLAS thread, as the stages run in-process (pipeline.build.run_stage), so an item
+    """Worker initialiser: one BLAS thread, as the stages run in-process (pipeline.builder.run_stage), so an item
     gives the same bits in a worker as serially."""
     from threadpoolctl import threadpool_limits
 
@@ -127,6 +138,7 @@ class ProcessExecutor:
             futures = {pool.submit(_guarded, fn, item): i for i, item in enumerate(items)}
             for future in cf.as_completed(futures):
                 results[futures[future]] = future.result()  # internal errors propagate here
+                _logged(label, len(results), len(items), results[futures[future]])
                 progress.advance(progress.task_ids[0], units[futures[future]])
         return [results[i] for i in range(len(items))]
 
@@ -187,7 +199,8 @@ class DaskExecutor:
                 self._scratch = tempfile.mkdtemp(prefix=f".dask.tmp-{os.getpid()}-", dir=self.scratch)
             # Loopback only, no dashboard; the scheduler's small HTTP server (health, metrics) on a free port.
             # Workers keep glibc's adaptive malloc: the nanny's default MALLOC_TRIM_THRESHOLD_ (65536) also fixes
-            # the mmap threshold, so every large numpy temporary becomes fresh pages (bakes ran twice as slow).
+            # the mmap threshold, so every large numpy temporary becomes fresh pages, which slows a bake
+            # (docs/results.md).
             settings: dict[str, Any] = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
             if self._scratch is not None:  # the scheduler's and nannies' scratch space too, not only the workers'
                 settings["temporary-directory"] = self._scratch
@@ -243,6 +256,7 @@ class DaskExecutor:
                 for future in as_completed(futures, loop=client.loop):
                     i = index[future.key]
                     results[i] = future.result()  # internal errors (and KilledWorker) propagate here
+                    _logged(label, len(results), len(items), results[i])
                     progress.advance(progress.task_ids[0], units[i])
         except BaseException:
             client.cancel(futures)

@@ -26,7 +26,7 @@ def small_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def composed_asset(small_session: Path) -> Path:
     """:func:`small_session` built through every stage, compose included (level 5 atlases)."""
-    from pipeline.build import build
+    from pipeline.builder import build
 
     asset = small_session.parent / "asset"
     build(small_session, asset)

@@ -29,7 +29,7 @@ ATLAS_LEVEL = 3
 
 @pytest.fixture(scope="module")
 def asset(small_session: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.stages.template import TemplateConfig
 
     root = tmp_path_factory.mktemp("bake")
@@ -465,7 +465,7 @@ def test_an_existing_scheduler_with_separate_dask_processes_gives_the_same_bake(
 
 
 def test_per_scan_stages_run_on_dask(asset, session, dask_executor, tmp_path) -> None:
-    from pipeline.build import build
+    from pipeline.builder import build
 
     (report,) = build(session, tmp_path / "asset", workers=dask_executor, stages=("ingest",))
     assert report.status == "ran"
@@ -480,9 +480,9 @@ def test_per_scan_stages_run_on_dask(asset, session, dask_executor, tmp_path) ->
 
 @pytest.mark.parametrize("kind", ["bvh", "trc"])
 def test_baked_surfaces_are_near_the_true_surfaces(asset, session, body, kind) -> None:
-    from pipeline.evaluate.interpolation import TrueSurface
-    from pipeline.evaluate.truth import subject_truth
     from pipeline.formats.arrays import read_npz
+    from pipeline.metrics.interpolation import TrueSurface
+    from pipeline.metrics.truth import subject_truth
 
     take = f"truth_{kind}"
     assert _bake(asset, session / "motion" / f"{TAKE}.{kind}", take, "--chunk", "60") == 0

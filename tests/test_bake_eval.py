@@ -1,4 +1,4 @@
-"""posable evaluate's ``bake`` section (pipeline.evaluate.bake): baked takes against the motion take's true surfaces.
+"""posable evaluate's ``bake`` section (pipeline.metrics.bake): baked takes against the motion take's true surfaces.
 
 The fixture is a copy of the small composed asset (tests/conftest.py, level 5), so the takes baked here never reach
 the tests that share the original. A few frames of the session's BVH take are baked (frames 1-31: the true surfaces
@@ -35,7 +35,7 @@ def session(small_session: Path):
 
 def _section(asset: Path, session) -> dict:
     from pipeline.asset import open_asset
-    from pipeline.evaluate import bake as bake_section
+    from pipeline.metrics import bake as bake_section
 
     layout, _ = open_asset(asset)
     return bake_section.section(layout, session, session.truth_dir)
@@ -43,8 +43,8 @@ def _section(asset: Path, session) -> dict:
 
 def test_without_a_baked_take_the_section_says_why(asset, session) -> None:
     from pipeline.asset import open_asset
-    from pipeline.evaluate import bake as bake_section
-    from pipeline.evaluate import sections
+    from pipeline.metrics import bake as bake_section
+    from pipeline.metrics import sections
 
     assert "bake" in [m.NAME for m in sections()]
     layout, _ = open_asset(asset)
@@ -58,8 +58,8 @@ def test_without_a_baked_take_the_section_says_why(asset, session) -> None:
 def test_the_section_measures_the_shot_as_the_body_at_the_solved_poses(asset, session, small_session) -> None:
     from pipeline.body.model import PosableBody
     from pipeline.core.kinematics import Poses
-    from pipeline.evaluate.interpolation import TrueSurface, distance_stats, sample_regions
-    from pipeline.evaluate.truth import motion_truth, subject_truth
+    from pipeline.metrics.interpolation import TrueSurface, distance_stats, sample_regions
+    from pipeline.metrics.truth import motion_truth, subject_truth
     from pipeline.motion.retarget import MOCAP_RETARGET
     from pipeline.motion.takes import load_motion, load_rig
 

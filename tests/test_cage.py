@@ -27,10 +27,10 @@ from pipeline.specs.cage import CAGE_TEMPLATE, boundary_edges, load_cage, mirror
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 # Two bent-elbow arm scans and a twisted one: with arm_11 alone (bent and twisted 130 degrees) the elbow's axis is
-# not determined, and the solve may trade the bend for the forearm's twist (elbow -18, twist 175 degrees at 2.2 mm
-# residual), a skeleton whose forearm then wrings the cage; arm_10 bends without the twist and fixes the elbow's
-# axis. The twist's axis needs arm_03 (twisted, straight): without it the solve put the forearm's axis across the
-# forearm (z 0.9), arm_11 bent -30 degrees, and the Cauchy loss of session 6 flipped a face of that pose.
+# not determined, and the solve may trade the bend for the forearm's twist (a nearly straight elbow twisted half a
+# turn), a skeleton whose forearm then wrings the cage; arm_10 bends without the twist and fixes the elbow's
+# axis. The twist's axis needs arm_03 (twisted, straight): without it the solve can put the forearm's axis across
+# the forearm and bend arm_11 backwards, and the stage's Cauchy loss then flips a face of that pose.
 SCANS = ("arm_03", "arm_10", "arm_11", "shoulder_02", "shoulder_08", "torso_03")
 
 # Hand-set local rotations (axis in the parent's frame, degrees) on top of the bind pose.
@@ -67,7 +67,7 @@ def pose_frames(joint_paths, bind, rotations):
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.synth.session import synthesize
 
     root = tmp_path_factory.mktemp("cage")
@@ -448,7 +448,7 @@ def test_cage_layer_is_a_valid_skinned_catmull_clark_mesh(built, cage):
 
 
 def test_template_stage_skips_when_current(built):
-    from pipeline.build import build
+    from pipeline.builder import build
 
     (report,) = build(built / "session", built / "asset", stages=("template",))
     assert report.status == "skipped"

@@ -13,7 +13,7 @@ import pytest
 from conftest import SMALL_SCANS
 
 from pipeline.asset import AssetLayout
-from pipeline.build import StageContext, run_stage
+from pipeline.builder import StageContext, run_stage
 from pipeline.executor import make_executor
 from pipeline.session import load_session
 from pipeline.stages.compose import ComposeConfig

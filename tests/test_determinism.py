@@ -23,7 +23,7 @@ SCANS = ("arm_05", "shoulder_03", "torso_04")
 
 @pytest.fixture(scope="module")
 def builds(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.synth.session import synthesize
 
     root = tmp_path_factory.mktemp("determinism")

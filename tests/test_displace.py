@@ -1,9 +1,9 @@
 """displace: per-scan displacement atlases and examples.usda, checked against the virtual session's truth.
 
 The fixture builds the quick session's reference, arm_05 and torso_04 (seed 0) through the displace stage, the
-template refitted to the three scans (§4.3). Displaced samples that hit the scan lie about 0.24 mm (mean) from the
-true surface; filled samples a few millimetres (the worst at the hands, which the cage's hand cannot follow, and
-the arm's open ends); coverage about 0.75-0.79. The whole sessions' figures are in docs/metrics.md.
+template refitted to the three scans (§4.3). Displaced samples that hit the scan lie within 0.5 mm (mean) of the
+true surface; filled samples within a few millimetres (the worst at the hands, which the cage's hand cannot follow,
+and the arm's open ends). The whole sessions' figures are in docs/results.md, their keys in docs/metrics.md.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from pipeline.asset import AssetLayout
-from pipeline.build import StageContext
+from pipeline.builder import StageContext
 from pipeline.errors import InputError
 from pipeline.executor import SerialExecutor
 from pipeline.session import load_session
@@ -25,7 +25,7 @@ STAGES = ("ingest", "markers", "solve", "template", "displace")
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.synth.session import synthesize
 
     root = tmp_path_factory.mktemp("displace")
@@ -120,7 +120,7 @@ def test_low_coverage_stops_naming_the_scan(built):
 
 
 def test_rerun_skips(built):
-    from pipeline.build import build
+    from pipeline.builder import build
 
     root, _, _, _ = built
     reports = build(root / "session", root / "asset", stages=STAGES)
@@ -137,12 +137,11 @@ def test_template_was_refitted_to_every_scan(built):
     assert r["refit"] and r["refitExamples"] == len(session.scans) and r["refitLevel"] == 3
     shift = np.linalg.norm(cage.points - cage.fit_points, axis=1)
     assert shift.max() > 1e-4  # the refit moved the cage (posable:cage:fitPoints keeps where it was)
-    # A few-scan session moves single control points by up to ~35 mm (a cm-scale refit; a blow-up is metres).
+    # A few-scan session moves single control points by centimetres (the bounds; a blow-up moves them metres).
     assert 0 < r["refitShiftMeanMm"] < 10 and r["refitShiftMaxMm"] < 60
     # Three scans give each control vertex at most six measurements (with the mirror's), and the hands' are the least
-    # sure: the wrist's and hand's control points move most (40-80 mm), and the mean |d| rises a little. Measured:
-    # 4.10 -> 4.23 mm, and 4.12 -> 4.36 since session 13 moved the elbow twist's axis onto its hinge. The whole quick
-    # and paper sessions' refits lower it (3.60 -> 3.58 and 3.41 -> 3.35 mm).
+    # sure: the wrist's and hand's control points move most, and the mean |d| may rise a little, hence 1.1x; the whole
+    # quick and paper sessions' refits lower it (docs/results.md).
     assert r["refitMeanAbsDisplacementAfterMm"] <= 1.1 * r["refitMeanAbsDisplacementBeforeMm"]
     assert 0.3 < r["refitCoverageAfter"] <= 1.0
     np.testing.assert_allclose(cage.points[cage.point_mirror] * [-1, 1, 1], cage.points, atol=1e-6)  # float32
@@ -151,7 +150,7 @@ def test_template_was_refitted_to_every_scan(built):
 
 
 def test_evaluation_section_against_truth(built):
-    from pipeline.evaluate import displacement
+    from pipeline.metrics import displacement
 
     _, layout, session, _ = built
     assert displacement.needs(layout, session) == layout.examples_layer
@@ -226,6 +225,21 @@ def test_picture_colours_on_a_known_field(built, tmp_path):
         expected = _srgb_to_linear(colour.astype(float) / 255)
         np.testing.assert_allclose(np.median(hue, axis=0), expected / expected.sum(), atol=0.02)
         assert "100 % measured" in captions[1]
+
+
+def test_holes_have_a_colour_of_their_own_before_filling(built):
+    from pipeline.pictures.displacement import HOLE, ZERO, displacement_colours, example_surface, measured_colours
+
+    _, layout, _, _ = built
+    ex = example_surface(layout.root, "arm_05")
+    d, measured = ex["displacement"], ex["measured"]
+    assert 0 < measured.mean() < 1  # arm_05 has holes
+    colours = measured_colours(d, measured, 0.01)
+    np.testing.assert_array_equal(colours[~measured], np.tile(HOLE.astype(np.uint8), ((~measured).sum(), 1)))
+    np.testing.assert_array_equal(colours[measured], displacement_colours(d[measured], 0.01))
+    # Grey is far from every colour of the scale, a measured zero's blue included.
+    scale = displacement_colours(np.linspace(-0.01, 0.01, 201), 0.01).astype(float)
+    assert np.abs(scale - HOLE).sum(axis=1).min() > 100 and np.abs(ZERO - HOLE).sum() > 100
 
 
 def test_a_cage_layer_without_fit_points_reads_back_its_points(built, tmp_path):

@@ -1,4 +1,4 @@
-"""The displacement evaluation (pipeline.evaluate.displacement) against a synthetic truth with a known answer.
+"""The displacement evaluation (pipeline.metrics.displacement) against a synthetic truth with a known answer.
 
 The template is the level-4 limit surface of a cube cage (radii 0.8395-0.8660), the truth a finely tessellated
 sphere of radius 0.85. Measured samples carry the analytic ray-sphere distance, so the displaced surface lies on
@@ -12,7 +12,7 @@ import pytest
 import trimesh
 
 from pipeline.core.subdivision import Subdivision
-from pipeline.evaluate.displacement import displaced_errors, rows, summarise
+from pipeline.metrics.displacement import displaced_errors, rows, summarise
 
 RADIUS = 0.85
 CUBE = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]],
@@ -79,7 +79,7 @@ def test_no_filled_samples_gives_none_not_nan() -> None:
 
 
 def test_parts_name_the_rings_and_share_the_filled_error(case) -> None:
-    from pipeline.evaluate.displacement import sample_parts
+    from pipeline.metrics.displacement import sample_parts
 
     positions, normals, d, measured, (vertices, triangles) = case
     sub = Subdivision([4] * 6, np.ravel(CUBE_FACES), 8)

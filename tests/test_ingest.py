@@ -11,7 +11,7 @@ import tomli_w
 import trimesh
 
 from pipeline.asset import read_layer_stamp
-from pipeline.build import build
+from pipeline.builder import build
 from pipeline.errors import InputError
 from pipeline.usd.scans import read_scan_layer
 

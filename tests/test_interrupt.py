@@ -63,7 +63,7 @@ KILLER = textwrap.dedent("""
 def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, bytes], dict[str, float]]:
     """The tiny session, its asset built by one uninterrupted run of every stage, that asset's files, and the
     seconds each stage took."""
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.synth.session import synthesize
 
     root = tmp_path_factory.mktemp("interrupt")
@@ -131,7 +131,7 @@ def killed(built, tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[P
 
 @pytest.mark.parametrize("stage", STAGES)
 def test_a_killed_stage_resumes_to_the_uninterrupted_bytes(stage, built, killed) -> None:
-    from pipeline.build import build
+    from pipeline.builder import build
 
     root, reference, seconds = built
     asset, at, mode, code, err = killed[stage]
@@ -172,7 +172,7 @@ def test_a_run_with_other_inputs_stopped_midway_does_not_pass_for_current(built,
     stage must notice that its files are no longer X's, although its last layer still carries X's stamp."""
     import pipeline.formats.exr as exr
     import pipeline.stages.compose as compose
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.stages.displace import DisplaceConfig
 
     root, reference, _ = built

@@ -141,7 +141,7 @@ def test_kabsch_recovers_a_rigid_motion():
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.synth.session import synthesize
 
     root = tmp_path_factory.mktemp("markers")
@@ -153,7 +153,7 @@ def built(tmp_path_factory):
 
 def test_markers_against_truth(built):
     from pipeline.asset import open_asset
-    from pipeline.evaluate.markers import section as markers_section
+    from pipeline.metrics.markers import section as markers_section
     from pipeline.session import load_session
 
     layout, session_dir = open_asset(built / "asset")
@@ -186,7 +186,7 @@ def test_hand_override_wins(built, tmp_path):
 
     import tomli_w
 
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.session import load_session
     from pipeline.usd.markers import read_markers
 

@@ -9,7 +9,7 @@ import pytest
 
 @pytest.fixture(scope="module")
 def reference_only(tmp_path_factory):
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.synth.session import synthesize
 
     root = tmp_path_factory.mktemp("reference_only")

@@ -84,7 +84,7 @@ def session(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def rig(session):
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.motion.takes import load_rig
 
     asset = session.parent / "asset"

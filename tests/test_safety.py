@@ -168,7 +168,7 @@ def _listening(pid: int) -> list[tuple[int, str, int]]:
 
 
 def test_a_local_dask_cluster_listens_on_loopback_only_and_cleans_up(sealed, tmp_path) -> None:
-    from pipeline.build import build
+    from pipeline.builder import build
     from pipeline.executor import DaskExecutor, close_executor, make_executor
 
     root, *_ = sealed

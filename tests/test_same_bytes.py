@@ -23,7 +23,7 @@ RERUN = ("solve", "template", "displace")
 @pytest.fixture(scope="module")
 def rebuilt(composed_asset: Path, small_session: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A second asset from the same session: ``composed_asset``'s ingest and markers outputs, :data:`RERUN` rerun."""
-    from pipeline.build import build
+    from pipeline.builder import build
 
     again = tmp_path_factory.mktemp("same_bytes") / "asset"
     again.mkdir()

@@ -15,7 +15,8 @@ from pipeline.core.closest import distance_to_mesh
 from pipeline.formats.meshes import read_scan_mesh
 from pipeline.session import load_session, read_labels
 from pipeline.synth.markerplan import ARM_SHOULDER_REGIONS, MARKER_COLOURS, TORSO_REGIONS, place_markers
-from pipeline.synth.session import NOISE_SIGMA, PRESETS, scanned_height_range, synthesize
+from pipeline.synth.presets import PRESETS
+from pipeline.synth.session import NOISE_SIGMA, scanned_height_range, synthesize
 from pipeline.synth.subject import load_subject
 
 SCANS = ("arm_12", "shoulder_05", "torso_01")  # elbow bent 130 deg; arm lowered 45 deg; torso twisted
@@ -69,7 +70,7 @@ def test_occluded_creases_become_holes(session):
     """The inside of a bent elbow and the armpit of an arm held at the side are not scanned."""
     from pipeline.synth import posing
     from pipeline.synth.scanner import ScannerConfig, scan
-    from pipeline.synth.session import PRESETS, scanned_height_range
+    from pipeline.synth.session import scanned_height_range
     from pipeline.synth.subject import load_subject
 
     subject = load_subject({})
@@ -184,8 +185,9 @@ def test_markers_sit_on_skin_their_joint_carries(morph):
 
 
 def test_the_reference_scan_sees_the_markers(session):
-    """Markers go where the reference scan will see them (the scan a person labels): 131 of the 138 are visible
-    in this session's reference scan (noise and grazing dropouts hide a few), 110 without that preference."""
+    """Markers go where the reference scan will see them (the scan a person labels): at least 125 of the 138 are
+    visible in this session's reference scan (noise and grazing dropouts hide a few; docs/design.md, "Virtual
+    markers where the reference scan sees them")."""
     truth = _truth(session, "reference")
     assert truth["marker_painted"].all()
     assert truth["marker_visible"].sum() >= 125, int(truth["marker_visible"].sum())

@@ -38,7 +38,7 @@ import numpy as np
 from pipeline.core.posesolve import MarkerObservations, SolveOptions, solve
 from pipeline.core.rotations import matrix_to_quat
 from pipeline.core.skinning import dual_quaternion
-from pipeline.evaluate.solve import BONES, TRUE_CENTRES
+from pipeline.metrics.solve import BONES, TRUE_CENTRES
 from pipeline.specs.skeleton import load_skeleton
 from pipeline.synth import posing
 from pipeline.synth.subject import load_subject

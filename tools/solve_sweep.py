@@ -36,7 +36,7 @@ CENTRES = (("l_clavicle", "clavicle.L"), ("l_shoulder", "upperarm01.L"), ("l_elb
 
 def prepared(work: Path, name: str) -> Path:
     """``work/name``, holding ``session/`` and an ``asset/`` through ingest and markers (made if missing)."""
-    from pipeline.build import build
+    from pipeline.builder import build
 
     seed, morph = SESSIONS[name]
     session = work / name / "session"
@@ -53,8 +53,8 @@ def measured(folder: Path, robust: str | None, scale: float | None, hold: float 
     metres), against its truth (mm and %)."""
     from pipeline.asset import checked_layout
     from pipeline.core.posesolve import SolveOptions, solve
-    from pipeline.evaluate.solve import bone_errors
-    from pipeline.evaluate.truth import scan_truth, truth_index
+    from pipeline.metrics.solve import bone_errors
+    from pipeline.metrics.truth import scan_truth, truth_index
     from pipeline.session import load_session
     from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
     from pipeline.stages.solve import read_observations

@@ -2,5 +2,11 @@
 
 :mod:`.model` holds :class:`~pipeline.body.model.PosableBody`; :mod:`.data` reads the asset's layers into
 arrays, :mod:`.edits` edits the rig (§6), :mod:`.poses` builds, mirrors and blends poses. The limit surface it
-evaluates is :class:`pipeline.core.patchsurface.PatchSurface`.
+evaluates is :class:`pipeline.core.patchsurface.PatchSurface`. The vocabulary below lives here, apart from the
+compiled model, so the command line offers it without importing the kernels.
 """
+
+METHODS = ("template", "static", "nearest", "knn", "rbf")
+"""The displacement models of :meth:`~pipeline.body.model.PosableBody.evaluate` (see :mod:`pipeline.body.model`)."""
+BLENDS = ("delta", "paper")
+"""How the data sets' displacements are combined (see :mod:`pipeline.body.model`)."""

@@ -68,6 +68,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from pipeline.body import BLENDS, METHODS
 from pipeline.body.data import DATASETS, BodyData, read_body_data
 from pipeline.body.edits import EditedRig, edit_rig
 from pipeline.body.poses import mirror_pose, single_pose
@@ -84,10 +85,6 @@ from pipeline.core.subdivision import Subdivision
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-METHODS = ("template", "static", "nearest", "knn", "rbf")
-"""The displacement models of :meth:`PosableBody.evaluate` (module docstring)."""
-BLENDS = ("delta", "paper")
-"""How the data sets' displacements are combined (module docstring)."""
 DEFAULT_BLEND_WIDTH = 0.05
 """Metres along the surface: the width ``x`` of eq. 6's cosine ramp."""
 _RBF_MERGE = 0.02

@@ -1,7 +1,8 @@
-"""Motion in: a take (BVH, TRC or C3D) as poses of the solved skeleton, frame by frame (ARCHITECTURE §3, bake).
+"""Motion in: a take (BVH, TRC or C3D) as poses of the solved skeleton, frame by frame, for the bake stage.
 
 Two routes, both ending in :class:`pipeline.core.kinematics.Poses` of the solved rig (one per
-frame) with the take's frame rate and frame numbers:
+frame) with the take's frame rate and frame numbers, which the bake stage evaluates (docs/design.md, "Stages
+and the asset folder"):
 
 - **BVH** (another skeleton's joint angles) goes through a retarget map
   (:mod:`pipeline.motion.retarget`), as the paper drove its model with another person's motion capture;

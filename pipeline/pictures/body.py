@@ -180,8 +180,8 @@ def interpolation_picture(body: PosableBody, size: tuple[int, int] = (420, 420),
 def error_picture(body: PosableBody, truth_dir: Path, pose_name: str | None = None, size: tuple[int, int] = (560, 480)
                   ) -> NDArray[np.uint8]:
     """A held-out pose solved from its markers: static and knn coloured by distance to the true surface."""
-    from pipeline.evaluate.interpolation import TrueSurface
-    from pipeline.evaluate.truth import heldout_truth, mocap_marker_labels, subject_truth, truth_index
+    from pipeline.metrics.interpolation import TrueSurface
+    from pipeline.metrics.truth import heldout_truth, mocap_marker_labels, subject_truth, truth_index
 
     index = truth_index(truth_dir)
     names = sorted(index["heldout"])

@@ -4,8 +4,9 @@
 ``template/cage.usda`` in the scan's solved pose, and draws three panels of the level-``L`` limit surface (the
 atlas level) from the front:
 
-1. the measured displacement on the template, holes initialised to zero: blue is zero, magenta negative (the scan
-   lies inside the template), cyan positive (outside), saturating at the colour scale given in the caption,
+1. the measured displacement on the template: blue is zero, magenta negative (the scan lies inside the template),
+   cyan positive (outside), saturating at the colour scale given in the caption; the holes (samples no ray
+   measured) are grey, a colour of their own, so they never read as a measured zero,
 2. the same after the thin-plate hole filling of eq. 4,
 3. the displaced surface (limit position + d * limit normal) in grey.
 
@@ -31,6 +32,8 @@ NEGATIVE = np.array([235.0, 40.0, 225.0])
 """sRGB of a displacement at minus the scale (or below): magenta."""
 POSITIVE = np.array([40.0, 230.0, 235.0])
 """sRGB of a displacement at the scale (or above): cyan."""
+HOLE = np.array([150.0, 150.0, 150.0])
+"""sRGB of a sample no ray measured (before filling): grey, outside the blue-magenta-cyan scale."""
 
 MIN_SCALE_M = 0.002
 """The colour scale never drops below 2 mm, so a nearly perfect fit does not show its noise at full saturation."""
@@ -47,6 +50,14 @@ def displacement_colours(d: ArrayLike, scale: float) -> NDArray[np.uint8]:
     a = np.abs(t)[:, None]
     end = np.where((t < 0)[:, None], NEGATIVE, POSITIVE)
     return np.rint((1.0 - a) * ZERO + a * end).astype(np.uint8)
+
+
+def measured_colours(d: ArrayLike, measured: ArrayLike, scale: float) -> NDArray[np.uint8]:
+    """``(N, 3) uint8`` sRGB of displacements ``d`` (metres) where ``measured (N,) bool``, :data:`HOLE` elsewhere:
+    the "before filling" panel of Fig. 5."""
+    out = displacement_colours(d, scale)
+    out[~np.asarray(measured, dtype=bool)] = HOLE.astype(np.uint8)
+    return out
 
 
 def colour_scale(d: ArrayLike, measured: ArrayLike) -> float:
@@ -130,12 +141,12 @@ def displacement_panels(asset_dir: str | Path, scan: str, width: int = 560
     lo, hi = both.min(axis=0), both.max(axis=0)
     aspect = float(np.clip((hi[1] - lo[1]) / max(hi[0] - lo[0], 1e-9), 0.45, 1.4))
     camera = frame_bounds(lo, hi, "front", width=width, height=round(width * aspect))
-    before = render_mesh(pos, tri, camera, colours=displacement_colours(np.where(measured, d, 0.0), scale),
+    before = render_mesh(pos, tri, camera, colours=measured_colours(d, measured, scale),
                          colours_on="vertices")
     after = render_mesh(pos, tri, camera, colours=displacement_colours(d, scale), colours_on="vertices")
     surface = render_mesh(displaced, tri, camera)
     mm = f"{scale * 1000:.0f} mm"
-    captions = [f"{scan}: before filling (holes 0), cyan +{mm}, magenta -{mm}",
+    captions = [f"{scan}: before filling (holes grey), cyan +{mm}, magenta -{mm}",
                 f"after filling ({100 * measured.mean():.0f} % measured)",
                 "displaced surface"]
     return [_colour_bar(before, scale), _colour_bar(after, scale), surface], captions

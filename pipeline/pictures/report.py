@@ -15,7 +15,7 @@ and no network resource. Sections (``docs/report.md`` explains how to read them)
   region;
 * *Pictures*: the paper's figures regenerated from this asset, with captions.
 
-The figures against the truth are :func:`pipeline.evaluate.evaluate`'s (given as ``metrics``, or computed here
+The figures against the truth are :func:`pipeline.metrics.evaluate`'s (given as ``metrics``, or computed here
 when a truth folder is known). A stage that has not run reads "not run"; the page is written all the same.
 Every string on the page goes through :func:`html.escape`.
 """
@@ -81,7 +81,7 @@ FIGURES: tuple[Figure, ...] = (
            "points as discs). Right: the Catmull-Clark limit surface of the cage, its faces tinted by data set "
            "(torso blue, shoulder gold, arm green).", "the template stage"),
     Figure("displacement", "displacement_{scan}.png", "Fig. 5: displacement before and after hole filling",
-           "One example's displacement on its posed template: measured only (holes 0), after the thin-plate hole "
+           "One example's displacement on its posed template: measured only (holes grey), after the thin-plate hole "
            "filling of eq. 4, and the displaced surface. Blue is no displacement, cyan outward, magenta inward.",
            "the displace stage"),
     Figure("blend_weights", "body_blend_weights.png", "Fig. 6: blending weights",
@@ -368,7 +368,7 @@ def _truth_rows(ctx: _Context, name: str) -> str:
                         "that does not measure it)")
         return note("not measured against a truth: a virtual session's report has these figures "
                     "(posable report ASSET --truth SESSION/truth)")
-    module = import_module(f"pipeline.evaluate.{name}")
+    module = import_module(f"pipeline.metrics.{name}")
     return table(("against the truth", "value"), module.rows(ctx.metrics[name]))
 
 
@@ -711,7 +711,7 @@ def write_report(asset_dir: Path, out_dir: Path, truth_dir: Path | None = None, 
     """Write the report of the asset ``asset_dir`` into ``out_dir``; returns ``out_dir/index.html``.
 
     ``truth_dir``: a virtual session's truth folder (default: the session's ``truth/`` when it has one);
-    ``metrics``: :func:`pipeline.evaluate.evaluate`'s result (computed here from ``truth_dir`` when None and a
+    ``metrics``: :func:`pipeline.metrics.evaluate`'s result (computed here from ``truth_dir`` when None and a
     truth is known; the interpolation section takes a minute or more); ``pictures_dir``: a folder of pictures
     already drawn (the demo's ``pictures/``), copied into ``out_dir/pictures/``; when None, the pictures are drawn
     here into ``out_dir/pictures/``. Every file is written atomically (index.html last), so a reader sees the
@@ -732,9 +732,9 @@ def write_report(asset_dir: Path, out_dir: Path, truth_dir: Path | None = None, 
         raise InputError(truth_dir, "not a truth folder (no truth.json); only virtual sessions have truth")
     truth_dir = Path(truth_dir).resolve() if truth_dir is not None else None
     if metrics is None and truth_dir is not None and session is not None:
-        from pipeline.evaluate import evaluate
+        from pipeline.metrics import measure
 
-        metrics = evaluate(layout, session, truth_dir)
+        metrics = measure(layout, session, truth_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     target = out_dir / PICTURES_FOLDER
     if pictures_dir is None:

@@ -1,9 +1,10 @@
-"""compose (paper §5, §6; ARCHITECTURE §3): the delivered USD asset, its pose variants baked by k-NN blending.
+"""compose (paper §5, §6): the delivered USD asset, its pose variants baked by k-NN blending.
 
 Reads the rig, the cage and the examples (through :class:`pipeline.body.model.PosableBody`), and writes the layers of
-:mod:`pipeline.usd.composed` into the asset folder: one pose layer and one blended displacement atlas (plus its
-MIP-mapped renderer copy) per variant, ``payload.usdc``, and last ``asset.usda``, the interface: a run
-interrupted before the end leaves the previous ``asset.usda`` (or none), never one that names missing files.
+:mod:`pipeline.usd.composed` into the asset folder (docs/design.md, "Stages and the asset folder"): one pose
+layer and one blended displacement atlas (plus its MIP-mapped renderer copy) per variant, ``payload.usdc``, and
+last ``asset.usda``, the interface: a run interrupted before the end leaves the previous ``asset.usda`` (or
+none), never one that names missing files.
 
 Variants, in this order: ``reference`` (the neutral pose), every other example scan (its solved pose, where the
 subject stood in the scanner), and the poses of ``session.toml``'s ``[poses.<name>]`` (Table-1 joint angles in
@@ -41,7 +42,8 @@ from pipeline.asset import (
     remove_stale_temporaries,
     save_stage_atomically,
 )
-from pipeline.build import StageContext, StageReport
+from pipeline.builder import StageContext, StageReport
+from pipeline.core.posespace import DEFAULT_K
 from pipeline.errors import InputError
 from pipeline.executor import progress_bar
 
@@ -60,7 +62,7 @@ class ComposeConfig:
     """
 
     method: str = "knn"
-    k: int = 8
+    k: int = DEFAULT_K
     selection: str = REFERENCE_VARIANT
     edits: dict[str, float] = field(default_factory=dict)
     girth: float | None = None

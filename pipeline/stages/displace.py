@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pipeline.asset import AssetLayout, Provenance, file_digest, layer_identity, layer_is_current, save_stage_atomically
-from pipeline.build import StageContext, StageReport
+from pipeline.builder import StageContext, StageReport
 from pipeline.errors import InputError
 from pipeline.executor import failures
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.asset import Provenance, file_digest, layer_is_current, save_stage_atomically
-from pipeline.build import StageContext, StageReport
+from pipeline.builder import StageContext, StageReport
 from pipeline.errors import InputError
 from pipeline.executor import failures
 from pipeline.formats.meshes import read_scan_mesh

@@ -22,7 +22,7 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.asset import Provenance, file_digest, layer_is_current, save_stage_atomically
-from pipeline.build import StageContext, StageReport
+from pipeline.builder import StageContext, StageReport
 from pipeline.core.labelling import (
     ScanLabels,
     estimate_joints,

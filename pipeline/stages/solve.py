@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pipeline.asset import Provenance, file_digest, layer_is_current, save_stage_atomically
-from pipeline.build import StageContext, StageReport
+from pipeline.builder import StageContext, StageReport
 from pipeline.errors import InputError
 from pipeline.specs.skeleton import SKELETON_TEMPLATE, load_skeleton
 from pipeline.specs.templates import joint_path

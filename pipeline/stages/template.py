@@ -30,8 +30,8 @@ them all, robustly, in the bind pose (the reference pose, in which the cage is a
    paper's single average pose: a pose-dependent bulge, a bad solve or a ray through a gap in a few scans
    does not move the template, while a misfit seen in most of them does. The median stands for the examples
    only where they measured the vertex: one that fewer than ``refit_min_measured`` (half) of the pooled
-   examples measured keeps its fitted limit point. A thin-plate value there would be an extrapolation (the
-   open hip boundary of a three-scan session moved 44 mm when it took the reference scan's filled offset), and
+   examples measured keeps its fitted limit point. A thin-plate value there would be an extrapolation, which
+   moves an open boundary such as the hip's by centimetres (docs/design.md, "Refit"), and
    the few scans that do see it (the hands, the wrists) are those whose pose is least sure;
 4. solve ``M A = V`` (:func:`pipeline.core.cage.refit_cage`) in the bind pose.
 
@@ -57,7 +57,7 @@ from pipeline.asset import (
     layer_is_current,
     save_stage_atomically,
 )
-from pipeline.build import StageContext, StageReport
+from pipeline.builder import StageContext, StageReport
 from pipeline.core.displacement import DEFAULT_MAX_DISTANCE_FRACTION
 from pipeline.errors import InputError
 from pipeline.executor import failures

@@ -36,28 +36,13 @@ from pipeline.synth import posing
 from pipeline.synth.markerplan import MARKER_COLOURS, MarkerPlacement, place_markers
 from pipeline.synth.motion import write_take
 from pipeline.synth.poseplan import SESSION_POSES, PlannedScan, heldout_poses, scan_plan
+from pipeline.synth.presets import DEFAULT_PRESET, PRESETS, Preset
 from pipeline.synth.scanner import ScannerConfig, scan
 from pipeline.synth.subject import Subject, load_subject
 
 TRUTH_FORMAT = 1
 
 
-@dataclass(frozen=True)
-class Preset:
-    """How a session is scanned: pitch (metres), dot size and the number of held-out poses."""
-
-    name: str
-    pitch_horizontal: float
-    pitch_vertical: float
-    dot_radius: float
-    heldout: int
-
-
-PRESETS = {
-    "paper": Preset("paper", 0.005, 0.002, 0.005, 30),  # the Cyberware WB4 of §2.1
-    # Coarser pitch so the whole demo runs in minutes; dots grow so each still spans several samples.
-    "quick": Preset("quick", 0.006, 0.0025, 0.006, 12),
-}
 NOISE_SIGMA = 0.0005
 CLICKABLE_SAMPLES = 3
 """A dot with this many samples (in any view, whole or cut) is one a person labels by hand."""
@@ -162,7 +147,7 @@ def _scan_one(job: ScanJob) -> dict[str, Any]:
             "joint_names": sorted(joints)}
 
 
-def synthesize(root: str | os.PathLike[str], preset: str = "quick", seed: int = 0,
+def synthesize(root: str | os.PathLike[str], preset: str = DEFAULT_PRESET, seed: int = 0,
                morph: dict[str, float] | None = None, executor: Executor | None = None,
                only: tuple[str, ...] | None = None) -> dict[str, Any]:
     """Write a complete virtual session into ``root``; returns a summary (sizes, marker counts).

@@ -43,7 +43,7 @@ Array = NDArray[np.float64]
 WALL_CLOCK_KEYS: frozenset[str] = frozenset({"seconds"})
 """Keys of the solve stage's report that measure the run, not the rig (its minimiser's wall time): never written
 into the layer, so two solves of one session give the same bytes, and dropped when an older layer still has them.
-They stay in the stage's :class:`~pipeline.build.StageReport` and ``posable.json``'s timings."""
+They stay in the stage's :class:`~pipeline.builder.StageReport` and ``posable.json``'s timings."""
 
 
 def _floats(values: Any) -> dict[str, float]:

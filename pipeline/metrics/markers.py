@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.asset import AssetLayout
 from pipeline.errors import InputError
-from pipeline.evaluate.truth import scan_truth, truth_index
+from pipeline.metrics.truth import scan_truth, truth_index
 from pipeline.session import Session
 
 NAME = "markers"

@@ -10,7 +10,7 @@ import numpy as np
 
 from pipeline.asset import AssetLayout, recorded_seconds
 from pipeline.errors import InputError
-from pipeline.evaluate.truth import heldout_truth, mocap_marker_labels, scan_truth, truth_index
+from pipeline.metrics.truth import heldout_truth, mocap_marker_labels, scan_truth, truth_index
 from pipeline.session import Session
 from pipeline.stages.solve import loss_of
 
@@ -106,7 +106,7 @@ def bone_errors(solved: Mapping[str, np.ndarray], true_joint: Mapping[str, np.nd
 
 def _heldout_frames(truth_dir: Path, index: dict[str, Any], labels: tuple[str, ...]) -> np.ndarray:
     """The held-out poses' true marker positions (F, M, 3) in ``labels`` order (NaN for a label the truth lacks:
-    a rig's mirror twins in a truth written before them)."""
+    a rig's mirror twins in a truth that has none)."""
     from pipeline.core.posesolve import frames_in_order
 
     frames = np.array([heldout_truth(truth_dir, name)["markers"] for name in sorted(index["heldout"])])

@@ -6,8 +6,8 @@ surfaces at a few frames (``truth/motion/<take>.npz``: ``surface_frames``, ``sur
 the motion file's digest), from the asset as it is now (the chunks' records of the asset's layers are current)
 and stitched (``shot.usda``). Its render mesh is read through the shot, as a DCC plays it (value clips over the
 composed asset), at each true frame the shot covers, and every point is measured to the closest point of the
-true surface, as the interpolation section measures the body (:class:`~pipeline.evaluate.interpolation
-.TrueSurface`, :func:`~pipeline.evaluate.interpolation.sample_regions`): everything the cage covers, both
+true surface, as the interpolation section measures the body (:class:`~pipeline.metrics.interpolation
+.TrueSurface`, :func:`~pipeline.metrics.interpolation.sample_regions`): everything the cage covers, both
 sides, hands included, at the asset's surface level. When no take qualifies the section says why (``skipped``).
 Keys: docs/metrics.md.
 """
@@ -22,8 +22,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.asset import AssetLayout, file_digest, read_layer_stamp
-from pipeline.evaluate.interpolation import TrueSurface, distance_stats, sample_regions
-from pipeline.evaluate.truth import motion_takes, motion_truth, subject_truth
+from pipeline.metrics.interpolation import TrueSurface, distance_stats, sample_regions
+from pipeline.metrics.truth import motion_takes, motion_truth, subject_truth
 from pipeline.session import Session
 
 NAME = "bake"

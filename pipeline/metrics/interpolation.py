@@ -1,8 +1,8 @@
 """The interpolation section: the posable body at held-out poses against the true surface (paper §5, Fig. 7).
 
 For each held-out pose of the truth, its pose is solved from its true markers by IK with the asset's kinematics
-held fixed (as :mod:`pipeline.evaluate.solve` does), the body is evaluated with every method of
-:data:`pipeline.body.model.METHODS`, and each level-``L`` sample of the body is measured against the true surface
+held fixed (as :mod:`pipeline.metrics.solve` does), the body is evaluated with every method of
+:data:`pipeline.body.METHODS`, and each level-``L`` sample of the body is measured against the true surface
 (closest point on the true mesh), over everything the cage covers. Leave-one-out: each example scan is predicted
 from the others at its own solved pose and measured against its true surface. Limits: the same examples
 evaluated with themselves included (what the template, the displacement and the solved pose reach at all), and
@@ -20,12 +20,13 @@ from numpy.typing import NDArray
 from pipeline.asset import AssetLayout
 from pipeline.core.closest import MeshProximity
 from pipeline.errors import InputError
-from pipeline.evaluate.truth import heldout_truth, mocap_marker_labels, scan_truth, subject_truth, truth_index
+from pipeline.metrics.truth import heldout_truth, mocap_marker_labels, scan_truth, subject_truth, truth_index
 from pipeline.session import Session
 
 NAME = "interpolation"
 LEVEL = 4
-"""Samples measured: level 4 (about 25k points on the quick cage; level 5 quadruples the time, not the figures)."""
+"""Samples measured: level 4 (about 25k points on the shipped cage), fine enough for the figures at a quarter of
+level 5's cost."""
 CREASE_RADIUS = 0.06
 """Metres (bind pose): samples this close to an elbow joint centre or an armpit point are the ``creases``."""
 ARMPITS = {"l": ("chest.flc", "chest.blc"), "r": ("chest.frc", "chest.brc")}
@@ -175,9 +176,10 @@ def section(layout: AssetLayout, session: Session, truth_dir: Path, level: int =
     ``by_dataset``), ``self`` (each example with itself included) and ``ik_pose`` (itself included, at the pose IK
     finds from its true markers); ``examples``, ``dropped`` (examples left out for underdetermined joints),
     ``level``, ``samples``, ``blend``, ``k``. With ``oracle``: ``oracle_pose.<method>`` for template, static and
-    knn at the pose :func:`fit_pose_to_surface` fits to each true surface for that method (slow: ~5 s a fit).
+    knn at the pose :func:`fit_pose_to_surface` fits to each true surface for that method (slow: one fit per surface).
     """
-    from pipeline.body.model import METHODS, PosableBody
+    from pipeline.body import METHODS
+    from pipeline.body.model import PosableBody
     from pipeline.core.namedpose import skeleton_poses
 
     if not layout.examples_layer.is_file():

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.asset import AssetLayout
-from pipeline.evaluate.truth import scan_truth, subject_truth
+from pipeline.metrics.truth import scan_truth, subject_truth
 from pipeline.session import Session
 
 NAME = "displacement"

@@ -9,6 +9,7 @@ already matches, so a rerun after a crash resumes and a rerun after no change do
 from __future__ import annotations
 
 import importlib
+import logging
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -20,7 +21,8 @@ from pipeline.executor import Executor, make_executor
 from pipeline.session import Session, load_session
 
 STAGE_MODULES: tuple[str, ...] = ("ingest", "markers", "solve", "template", "displace", "compose")
-"""Stages in the order they run; later issues append theirs (markers, solve, template, ...)."""
+"""Stages in the order they run."""
+_LOG = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -52,16 +54,19 @@ def run_stage(name: str, context: StageContext, config: Any = None) -> StageRepo
 
     The stage runs with one BLAS thread: OpenBLAS sums a product in an order that depends on its thread count,
     so the same markers solved with one or two threads differ in the last bits, and every layer downstream with
-    them (measured: the solve's residuals 1e-12 apart, then 30 files of a small asset). The stages' dense
+    them (same input, same bytes: docs/design.md, "Conventions"). The stages' dense
     algebra is small (a few hundred unknowns; as fast on one thread) and their parallelism is across items.
     """
     from threadpoolctl import threadpool_limits
 
     module = importlib.import_module(f"pipeline.stages.{name}")
+    _LOG.info("%s: started on %s", name, context.layout.root)
     started = time.perf_counter()
     with threadpool_limits(limits=1, user_api="blas"):
         report: StageReport = module.run(context) if config is None else module.run(context, config)
-    return StageReport(report.stage, report.status, report.summary, time.perf_counter() - started, report.details)
+    seconds = time.perf_counter() - started
+    _LOG.info("%s: %s in %.1f s: %s", name, report.status, seconds, report.summary)
+    return StageReport(report.stage, report.status, report.summary, seconds, report.details)
 
 
 def build(session_dir: Path, asset_dir: Path, workers: int | str | None = 1, wait: bool = False,
