@@ -31,7 +31,7 @@ import os
 import re
 import shutil
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,101 @@ from pipeline.errors import BusyError, InputError
 
 ASSET_FORMAT = 1
 _TEMP_MARK = ".tmp-"
+
+
+# --------------------------------------------------------------------------------------------
+# names that become paths, folders that hold someone's work
+
+NAME_RULE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_-]{0,63}$")
+"""A name that becomes a file or folder name (a take, an edit, a scan, a pose): letters, digits, ``_`` and ``-``,
+not starting with ``-`` (it would read as an option), at most 64 characters. No ``.``, no separator: such a name
+can never leave the folder it names something in."""
+IDENTIFIER_RULE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
+"""A name that also becomes a USD prim or variant name (a scan, a pose): :data:`NAME_RULE` without ``-`` and not
+starting with a digit."""
+
+
+def name_problem(value: object, identifier: bool = False) -> str | None:
+    """Why ``value`` cannot be a name (:data:`NAME_RULE`, or :data:`IDENTIFIER_RULE` with ``identifier``), as a
+    clause; None when it can."""
+    rule = IDENTIFIER_RULE if identifier else NAME_RULE
+    if not isinstance(value, str) or not rule.match(value):
+        allowed = ("letters, digits and '_', starting with a letter or '_'" if identifier else
+                   "letters, digits, '_' and '-', not starting with '-'")
+        return f"{value!r} is not a name: {allowed}, at most 64 characters (it becomes a file name)"
+    return None
+
+
+def checked_name(value: object, what: str, identifier: bool = False) -> str:
+    """``value`` if it is a name (:func:`name_problem`), else an InputError naming ``what`` (an option such as
+    ``--take``, or a file and key)."""
+    problem = name_problem(value, identifier)
+    if problem:
+        raise InputError(what, problem)
+    return str(value)
+
+
+def checked_output_folder(folder: str | os.PathLike[str], recognised: Callable[[Path], bool], what: str,
+                          force: bool = False) -> Path:
+    """``folder`` resolved, if a command may write into it: it does not exist, is empty, or ``recognised(folder)``
+    says it holds what this command writes (``what``, e.g. "a virtual session"). Anything else is someone's work:
+    an InputError unless ``force``. A file where the folder should be is refused even with ``force``."""
+    path = Path(folder).resolve()
+    if not str(folder).strip():
+        raise InputError("''", f"expected a folder for {what}, got an empty name")
+    if path.exists() and not path.is_dir():
+        raise InputError(path, f"is a file, not a folder for {what}")
+    if force or not path.is_dir() or not any(path.iterdir()) or recognised(path):
+        return path
+    shown = ", ".join(sorted(e.name for e in path.iterdir())[:4])
+    raise InputError(path, f"holds files that are not {what} ({shown}, ...): name an empty or new folder, or pass "
+                           "--force to write into it anyway")
+
+
+def checked_output_file(path: str | os.PathLike[str], recognised: Callable[[Path], bool], what: str,
+                        force: bool = False) -> Path:
+    """``path`` resolved, if a command may write it: it does not exist, or ``recognised(path)`` says this command
+    wrote it (``what``, e.g. "a picture of posable's"). An existing file of someone else's is refused unless
+    ``force``; a folder, or an empty name, always."""
+    if not str(path).strip():
+        raise InputError("''", f"expected a file name for {what}, got an empty name")
+    out = Path(path).resolve()
+    if out.is_dir():
+        raise InputError(out, f"is a folder, not a file for {what}")
+    if out.exists() and not force and not recognised(out):
+        raise InputError(out, f"exists and is not {what}: name a new file, or pass --force to replace it")
+    return out
+
+
+def folder_record(folder: str | os.PathLike[str], command: str) -> Path:
+    """The file by which a command that writes a whole folder (``report``, ``demo``) marks the folder as its own:
+    ``.posable-<command>``, written before anything else, so a rerun after a crash recognises it."""
+    return Path(folder) / f".posable-{command}"
+
+
+def claim_folder(folder: str | os.PathLike[str], command: str) -> None:
+    """Create ``folder`` (if new) and write its :func:`folder_record` for ``command``."""
+    record = folder_record(folder, command)
+    if not record.is_file():
+        write_text_atomically(record, json.dumps({"command": f"posable {command}", "posable": __version__}) + "\n")
+
+
+def is_claimed_by(command: str) -> Callable[[Path], bool]:
+    """A recogniser for :func:`checked_output_folder`: the folder holds ``command``'s :func:`folder_record`."""
+    return lambda folder: folder_record(folder, command).is_file()
+
+
+def is_asset_folder(folder: str | os.PathLike[str]) -> bool:
+    """True for a folder that ``posable build`` made: its ``posable.json`` reads as an asset record, or it holds
+    only the lock of a build that stopped before writing one."""
+    layout = AssetLayout(Path(folder).resolve())
+    if {e.name for e in layout.root.iterdir()} <= {layout.lock.name}:
+        return True
+    try:
+        read_asset_record(layout)
+    except InputError:
+        return False
+    return True
 
 
 # --------------------------------------------------------------------------------------------
@@ -240,11 +335,11 @@ class AssetLayout:
         return self.root / "scans"
 
     def scan_layer(self, scan: str) -> Path:
-        return self.scans_dir / f"{scan}.usdc"
+        return self.scans_dir / f"{checked_name(scan, 'scan')}.usdc"
 
     def markers_layer(self, scan: str) -> Path:
         """The markers of a scan; sublayers :meth:`scan_layer`."""
-        return self.scans_dir / f"{scan}.markers.usda"
+        return self.scans_dir / f"{checked_name(scan, 'scan')}.markers.usda"
 
     @property
     def skeleton_layer(self) -> Path:
@@ -255,7 +350,7 @@ class AssetLayout:
         return self.root / "template" / "cage.usda"
 
     def displacement_texture(self, scan: str) -> Path:
-        return self.root / "displacement" / f"{scan}.exr"
+        return self.root / "displacement" / f"{checked_name(scan, 'scan')}.exr"
 
     @property
     def examples_layer(self) -> Path:
@@ -266,7 +361,11 @@ class AssetLayout:
         return self.root / "asset.usda"
 
     def anim_dir(self, take: str) -> Path:
-        return self.root / "anim" / take
+        return self.root / "anim" / checked_name(take, "--take")
+
+    def edit_dir(self, name: str) -> Path:
+        """An edited body's folder (``posable compose --edit ... --as NAME``)."""
+        return self.root / "edits" / checked_name(name, "--as")
 
     @property
     def pictures_dir(self) -> Path:

@@ -16,7 +16,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.asset import AssetLayout, asset_lock, checked_layout, init_asset, record_timings
+from pipeline.asset import (
+    AssetLayout,
+    asset_lock,
+    checked_layout,
+    checked_output_folder,
+    init_asset,
+    is_asset_folder,
+    record_timings,
+)
 from pipeline.executor import Executor, make_executor
 from pipeline.session import Session, load_session
 
@@ -69,14 +77,17 @@ def run_stage(name: str, context: StageContext, config: Any = None) -> StageRepo
     return StageReport(report.stage, report.status, report.summary, seconds, report.details)
 
 
-def build(session_dir: Path, asset_dir: Path, workers: int | str | None = 1, wait: bool = False,
-          stages: tuple[str, ...] = STAGE_MODULES, configs: Mapping[str, Any] | None = None) -> list[StageReport]:
+def build(session_dir: str | Path, asset_dir: str | Path, workers: int | str | None = 1, wait: bool = False,
+          stages: tuple[str, ...] = STAGE_MODULES, configs: Mapping[str, Any] | None = None,
+          force: bool = False) -> list[StageReport]:
     """Validate the session, bind the asset folder to it, and run ``stages`` under the asset lock.
 
     ``configs`` maps a stage name to its config object (e.g. ``{"solve": SolveConfig(method="lbfgsb")}``);
-    stages not named use their defaults.
+    stages not named use their defaults. ``asset_dir`` must be new, empty or an asset; a folder of other files is
+    refused unless ``force``.
     """
     session = load_session(session_dir)
+    checked_output_folder(asset_dir, is_asset_folder, "a posable asset", force)
     layout = checked_layout(asset_dir, session.root)
     holder = "posable build" if tuple(stages) == STAGE_MODULES else f"posable {' '.join(stages)}"
     configs = configs or {}

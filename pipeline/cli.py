@@ -37,7 +37,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     morph = parse_morph(args.morph) if args.morph else {}
     started = time.perf_counter()
-    summary = synthesize(args.session, args.preset, args.seed, morph, make_executor(args.workers))
+    summary = synthesize(args.session, args.preset, args.seed, morph, make_executor(args.workers), force=args.force)
     seconds = time.perf_counter() - started
     points = list(summary["points_per_scan"].values())
     table = Table(title=f"virtual session {summary['root']}")
@@ -50,8 +50,14 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
+    from pipeline.asset import checked_name, checked_output_file
+    from pipeline.formats.images import is_posable_png
     from pipeline.pictures.scans import render_request
 
+    for option in ("scan", "truth", "take"):
+        if getattr(args, option) is not None:
+            checked_name(getattr(args, option), f"--{option}")
+    args.out = checked_output_file(args.out, is_posable_png, "a picture posable wrote", args.force)
     if args.take:
         from pipeline.formats.images import write_png
         from pipeline.pictures.take import take_contact_sheet
@@ -100,7 +106,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 
     executor = _executor(args)
     try:
-        reports = build(Path(args.session), Path(args.asset), workers=executor, wait=args.wait)
+        reports = build(args.session, args.asset, workers=executor, wait=args.wait, force=args.force)
     finally:
         close_executor(executor)
     for report in reports:
@@ -232,12 +238,14 @@ def cmd_solve(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import json
 
-    from pipeline.asset import write_text_atomically
-    from pipeline.metrics import evaluate, metrics_table
+    from pipeline.asset import checked_output_file, write_text_atomically
+    from pipeline.metrics import evaluate, is_metrics_file, metrics_table
 
+    out = checked_output_file(args.json, is_metrics_file, "figures posable evaluate wrote", args.force) \
+        if args.json is not None else None
     result = evaluate(args.asset, args.truth)
-    if args.json:
-        write_text_atomically(args.json, json.dumps(result, indent=2, sort_keys=True) + "\n")
+    if out is not None:
+        write_text_atomically(out, json.dumps(result, indent=2, sort_keys=True) + "\n")
     console.print(metrics_table(result))
     return 0
 
@@ -339,8 +347,8 @@ def cmd_report(args: argparse.Namespace) -> int:
             metrics = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
             raise InputError(path, f"unreadable metrics: {exc}") from None
-    index = write_report(Path(args.asset), Path(args.out), Path(args.truth) if args.truth else None, metrics,
-                         Path(args.pictures) if args.pictures else None)
+    index = write_report(Path(args.asset), args.out, Path(args.truth) if args.truth else None, metrics,
+                         Path(args.pictures) if args.pictures else None, force=args.force)
     console.print(f"report: {index}")
     return 0
 
@@ -348,7 +356,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline.demo import run_demo
 
-    run_demo(Path(args.out), workers=args.workers, console=console)
+    run_demo(args.out, workers=args.workers, console=console, force=args.force)
     return 0
 
 
@@ -402,6 +410,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(handler=handler)
         return p
 
+    def force(p: argparse.ArgumentParser, what: str) -> None:
+        p.add_argument("--force", action="store_true",
+                       help=f"write even where {what} holds files posable did not write there (default: refuse, "
+                            "exit status 2)")
+
     def workers(p: argparse.ArgumentParser) -> None:
         p.add_argument("--workers", default="1", metavar="N",
                        help="local worker processes for per-scan work: a number, 'auto' or 'none' (default 1)")
@@ -423,12 +436,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     p.add_argument("--morph", default="", metavar="K=V,...",
                    help="body shape, MakeHuman macros in [0, 1], e.g. muscle=0.8,weight=0.3")
+    force(p, "SESSION")
     workers(p)
 
     p = add("build", cmd_build, "Run every stage on a session, incrementally (skips what is up to date).")
     p.add_argument("session", metavar="SESSION")
     p.add_argument("asset", metavar="ASSET")
     p.add_argument("--wait", action="store_true", help="wait for another run on the same asset instead of failing")
+    force(p, "ASSET")
     scheduler(p)
 
     for name, handler, text in (
@@ -466,6 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("asset", metavar="ASSET")
     p.add_argument("--truth", metavar="DIR", help="the truth folder (default: the session's truth/)")
     p.add_argument("--json", metavar="FILE", help="also write every figure to FILE as JSON")
+    force(p, "--json FILE")
 
     p = add("bake", cmd_bake, "Bake a take (BVH, TRC or C3D) through the posable body into chunked USD caches, "
                               "value clips and a shot layer (asset/anim/TAKE/).")
@@ -501,6 +517,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cage", action="store_true",
                    help="SOURCE is an asset: draw the scan --scan with the posed cage and its limit surface (Fig. 3)")
     p.add_argument("--out", required=True, metavar="PNG")
+    force(p, "--out PNG")
 
     p = add("report", cmd_report, "Write a static HTML report of an asset (DIR/index.html and DIR/pictures/): the "
                                   "session, each stage's tables, the figures against the truth and the paper's "
@@ -514,6 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="figures already measured ('posable evaluate --json FILE') instead of measuring them again")
     p.add_argument("--pictures", metavar="DIR",
                    help="copy the pictures of DIR (e.g. the demo's) instead of drawing them")
+    force(p, "--out DIR")
 
     p = add("compose", cmd_compose, "Compose the delivered USD asset: pose variants baked by k-NN blending "
                                     "(asset.usda, payload.usdc, poses/).")
@@ -537,6 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("demo", cmd_demo, "The newcomer's first run: a quick virtual session through every stage there is.")
     p.add_argument("out", nargs="?", default="build/demo", metavar="OUT")
+    force(p, "OUT")
     workers(p)
     return parser
 

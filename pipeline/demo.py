@@ -16,7 +16,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from pipeline.asset import open_asset, write_text_atomically
+from pipeline.asset import checked_output_folder, claim_folder, is_claimed_by, open_asset, write_text_atomically
 from pipeline.builder import build
 from pipeline.executor import make_executor
 from pipeline.formats.images import write_png
@@ -36,10 +36,13 @@ TAKE_MARKERS = f"{TAKE}_trc"
 """The same take baked from its marker trajectories (IK) instead of its BVH joint angles."""
 
 
-def run_demo(out: Path, workers: int | str | None = "auto", console: Console | None = None) -> dict[str, Path]:
-    """Run the demo into ``out``; returns the paths it wrote (session, asset, pictures)."""
+def run_demo(out: str | Path, workers: int | str | None = "auto", console: Console | None = None,
+             force: bool = False) -> dict[str, Path]:
+    """Run the demo into ``out``; returns the paths it wrote (session, asset, pictures). ``out`` must be new, empty
+    or a demo's (its ``.posable-demo`` record); a folder of other files is refused unless ``force``."""
     console = console or Console()
-    out = out.resolve()
+    out = checked_output_folder(out, is_claimed_by("demo"), "a posable demo", force)
+    claim_folder(out, "demo")
     session, asset, pictures = out / "session", out / "asset", out / "pictures"
     timings = Table(title="posable demo")
     timings.add_column("step")

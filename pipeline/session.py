@@ -16,8 +16,9 @@ from pathlib import Path, PurePosixPath
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from pipeline.asset import name_problem
 from pipeline.errors import InputError
 from pipeline.formats.files import read_input_text
 from pipeline.specs.poses import DATASETS, validated_pose
@@ -28,18 +29,28 @@ SESSION_FORMAT = 1
 SCAN_DATASETS = ("reference", *DATASETS)
 UNITS_TO_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
-Name = Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9_]*$", max_length=64)]
+
+def _identifier(value: str) -> str:
+    problem = name_problem(value, identifier=True)
+    if problem:
+        raise ValueError(problem)
+    return value
+
+
+Name = Annotated[str, AfterValidator(_identifier)]
+"""A scan, pose or marker name: it becomes a file name and a USD prim name (:func:`pipeline.asset.name_problem`)."""
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
-def _relative_path(value: str) -> str:
-    """A path inside the session folder: relative, POSIX, no '..'."""
+def _relative_path(value: str, key: str) -> str:
+    """A path inside the session folder: relative, POSIX, no '..' (``key`` names it in the error)."""
     path = PurePosixPath(value)
     if not value or path.is_absolute() or ".." in path.parts or "\\" in value:
-        raise ValueError(f"must be a relative path inside the session folder, got {value!r}")
+        raise ValueError(f"key '{key}' must be a relative path inside the session folder, got {value!r} (a session "
+                         "whose files live elsewhere says allow_outside = true)")
     return value
 
 
@@ -58,7 +69,6 @@ class ScanModel(_Strict):
     labels: str | None = None
     date: str | None = None
 
-    _paths = field_validator("file", "labels")(lambda v: v if v is None else _relative_path(v))
 
 
 class SessionModel(_Strict):
@@ -72,8 +82,19 @@ class SessionModel(_Strict):
     scans: list[ScanModel] = Field(min_length=1)
     poses: dict[Name, dict[str, float]] = Field(default_factory=dict)
     synth: dict[str, Any] = Field(default_factory=dict)  # how a virtual session was made (informative)
+    # A session handed over by someone else must not read the machine's other files into an asset: its files stay
+    # inside its folder unless its author says otherwise.
+    allow_outside: bool = False
 
-    _paths = field_validator("markerset")(_relative_path)
+    @model_validator(mode="after")
+    def _paths_inside(self) -> SessionModel:
+        if not self.allow_outside:
+            _relative_path(self.markerset, "markerset")
+            for i, scan in enumerate(self.scans):
+                _relative_path(scan.file, f"scans[{i}].file")
+                if scan.labels is not None:
+                    _relative_path(scan.labels, f"scans[{i}].labels")
+        return self
 
 
 class MarkerModel(_Strict):
@@ -103,8 +124,8 @@ def _validated(model: type[_Strict], doc: dict, path: Path) -> Any:
         if err["type"] == "missing":
             raise InputError(path, f"key '{loc}': required key is missing") from None
         got = err.get("input")
-        if err["type"] == "value_error":  # our own validators' messages already show the value
-            raise InputError(path, f"key '{loc}': {err['ctx']['error']}") from None
+        if err["type"] == "value_error":  # our own validators' messages already show the value (and a model's key)
+            raise InputError(path, f"key '{loc}': {err['ctx']['error']}" if loc else str(err["ctx"]["error"])) from None
         shown = "" if isinstance(got, dict | list) else f" (got {got!r})"
         raise InputError(path, f"key '{loc}': {err['msg']}{shown}") from None
 
@@ -262,8 +283,8 @@ def load_session(folder: str | Path) -> Session:
         if s.name in names:
             raise InputError(path, f"key 'scans[{i}].name': scan '{s.name}' is listed twice")
         names.add(s.name)
-        file = _existing(root, s.file, path, f"scans[{i}].file")
-        labels = _existing(root, s.labels, path, f"scans[{i}].labels") if s.labels else None
+        file = _existing(root, s.file, path, f"scans[{i}].file", model.allow_outside)
+        labels = _existing(root, s.labels, path, f"scans[{i}].labels", model.allow_outside) if s.labels else None
         scans.append(ScanSpec(s.name, s.dataset, file, labels, s.date))
     if model.reference_scan not in names:
         raise InputError(path, f"key 'reference_scan': no scan named '{model.reference_scan}' in [[scans]]")
@@ -271,7 +292,7 @@ def load_session(folder: str | Path) -> Session:
     if reference.dataset != "reference":
         raise InputError(path, f"key 'scans': the reference scan '{reference.name}' must have dataset = \"reference\"")
 
-    markerset = load_markerset(_existing(root, model.markerset, path, "markerset"))
+    markerset = load_markerset(_existing(root, model.markerset, path, "markerset", model.allow_outside))
     poses = {name: validated_pose(p, f"{path}: poses.{name}") for name, p in model.poses.items()}
     sc = model.scanner
     return Session(
@@ -282,11 +303,13 @@ def load_session(folder: str | Path) -> Session:
     )
 
 
-def _existing(root: Path, relative: str, session_file: Path, key: str) -> Path:
-    """``root / relative`` if it is a file that stays inside ``root`` (symlinks resolved)."""
+def _existing(root: Path, relative: str, session_file: Path, key: str, allow_outside: bool = False) -> Path:
+    """``root / relative`` if it is a file that stays inside ``root`` (symlinks resolved), or anywhere with
+    ``allow_outside``."""
     full = (root / relative).resolve()
-    if root not in full.parents:
-        raise InputError(session_file, f"key '{key}': path '{relative}' leaves the session folder")
+    if not allow_outside and root not in full.parents:
+        raise InputError(session_file, f"key '{key}': path '{relative}' leaves the session folder "
+                                       "(allow_outside = true lets a session read files elsewhere)")
     if not full.is_file():
         raise InputError(session_file, f"key '{key}': file '{relative}' not found")
     return full

@@ -120,9 +120,23 @@ def test_validate_passes_and_names_each_breakage(asset: Path, tmp_path: Path) ->
         rel.targetPathList.explicitItems = [Sdf.Path("/Body/Rig/Nowhere")]
         layer.Save()
 
+    def machine_path(folder: Path) -> None:  # a provenance naming its file as the build machine sees it
+        layer = Sdf.Layer.FindOrOpen(str(folder / "poses" / "arm_05.usdc"))
+        data = dict(layer.customLayerData)
+        data["source"] = str(folder / "poses" / "arm_05.exr")
+        layer.customLayerData = data
+        layer.Save()
+
+    def absolute_reference(folder: Path) -> None:
+        layer = Sdf.Layer.FindOrOpen(str(folder / "asset.usda"))
+        layer.GetPrimAtPath("/Body").referenceList.Prepend(Sdf.Reference(str(folder / "payload.usdc")))
+        layer.Save()
+
     cases = {"missing_texture": (missing_texture, "arm_05"), "point_count": (wrong_point_count, "torso_04"),
              "default_prim": (no_default_prim, "efault"), "units": (wrong_units, "etersPerUnit"),
-             "binding": (broken_binding, "shoulder_03")}
+             "binding": (broken_binding, "shoulder_03"),
+             "machine_path": (machine_path, "customLayerData.source"),
+             "absolute_reference": (absolute_reference, "composition arc: @/")}
     for name, (edit, expected) in cases.items():
         errors = broken(name, edit)
         assert any(expected in e for e in errors), (name, errors)

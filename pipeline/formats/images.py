@@ -30,6 +30,22 @@ def _as_image(image: ArrayLike) -> NDArray[np.uint8]:
     return np.ascontiguousarray(a)
 
 
+SOFTWARE = "posable"
+"""The PNG ``Software`` text every picture posable writes carries (:func:`is_posable_png`)."""
+
+
+def is_posable_png(path: str | os.PathLike[str]) -> bool:
+    """True for a PNG that :func:`write_png` wrote (its ``Software`` text is :data:`SOFTWARE`)."""
+    image = oiio.ImageInput.open(str(path))
+    if image is None:
+        oiio.geterror()
+        return False
+    try:
+        return image.format_name() == "png" and image.spec().getattribute("Software") == SOFTWARE
+    finally:
+        image.close()
+
+
 def write_png(path: str | os.PathLike[str], image: ArrayLike) -> None:
     """Write an 8-bit image to ``path`` as PNG, atomically. Raises OSError if OIIO cannot."""
     a = _as_image(image)
@@ -38,7 +54,9 @@ def write_png(path: str | os.PathLike[str], image: ArrayLike) -> None:
         out = oiio.ImageOutput.create(str(tmp))
         if out is None:
             raise OSError(f"{path}: cannot create a PNG writer: {oiio.geterror()}")
-        ok = out.open(str(tmp), oiio.ImageSpec(width, height, channels, oiio.UINT8))
+        spec = oiio.ImageSpec(width, height, channels, oiio.UINT8)
+        spec.attribute("Software", SOFTWARE)
+        ok = out.open(str(tmp), spec)
         ok = ok and out.write_image(a)
         error = out.geterror()
         out.close()

@@ -12,6 +12,7 @@ Only this package reads ``truth/`` (:mod:`pipeline.metrics.truth`). Each section
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Sequence
 from importlib import import_module
@@ -56,6 +57,15 @@ def evaluate(asset: str | os.PathLike[str], truth: str | os.PathLike[str] | None
     layout, session_dir = open_asset(asset)
     session = load_session(session_dir)
     return measure(layout, session, Path(truth) if truth is not None else session.truth_dir, only)
+
+
+def is_metrics_file(path: str | os.PathLike[str]) -> bool:
+    """True for a file ``posable evaluate --json`` wrote: a JSON object naming its session and truth."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(data, dict) and isinstance(data.get("session"), str) and isinstance(data.get("truth"), str)
 
 
 def metrics_table(result: dict[str, Any]) -> Table:

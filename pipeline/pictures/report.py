@@ -37,6 +37,9 @@ from typing import Any
 from pipeline import __version__
 from pipeline.asset import (
     AssetLayout,
+    checked_output_folder,
+    claim_folder,
+    is_claimed_by,
     open_asset,
     read_asset_record,
     read_layer_stamp,
@@ -706,8 +709,8 @@ def render_page(ctx: _Context) -> str:
 # entry point
 
 
-def write_report(asset_dir: Path, out_dir: Path, truth_dir: Path | None = None, metrics: dict | None = None,
-                 pictures_dir: Path | None = None) -> Path:
+def write_report(asset_dir: Path, out_dir: str | Path, truth_dir: Path | None = None, metrics: dict | None = None,
+                 pictures_dir: Path | None = None, force: bool = False) -> Path:
     """Write the report of the asset ``asset_dir`` into ``out_dir``; returns ``out_dir/index.html``.
 
     ``truth_dir``: a virtual session's truth folder (default: the session's ``truth/`` when it has one);
@@ -715,12 +718,13 @@ def write_report(asset_dir: Path, out_dir: Path, truth_dir: Path | None = None, 
     truth is known; the interpolation section takes a minute or more); ``pictures_dir``: a folder of pictures
     already drawn (the demo's ``pictures/``), copied into ``out_dir/pictures/``; when None, the pictures are drawn
     here into ``out_dir/pictures/``. Every file is written atomically (index.html last), so a reader sees the
-    old page or the new one; files already in ``out_dir`` are left alone.
+    old page or the new one; files already in ``out_dir`` are left alone. ``out_dir`` must be new, empty or a
+    report's (its ``.posable-report`` record); a folder of other files is refused unless ``force``.
     """
     from pipeline.session import load_session
 
     layout, session_dir = open_asset(asset_dir)
-    out_dir = Path(out_dir).resolve()
+    out_dir = checked_output_folder(out_dir, is_claimed_by("report"), "a posable report", force)
     session, session_error = None, ""
     try:
         session = load_session(session_dir)
@@ -735,7 +739,7 @@ def write_report(asset_dir: Path, out_dir: Path, truth_dir: Path | None = None, 
         from pipeline.metrics import measure
 
         metrics = measure(layout, session, truth_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    claim_folder(out_dir, "report")
     target = out_dir / PICTURES_FOLDER
     if pictures_dir is None:
         # Drawn into a fresh folder first, so a picture left in pictures/ by an earlier report never stands in for

@@ -56,6 +56,7 @@ from pipeline.asset import (
     AssetLayout,
     Provenance,
     asset_lock,
+    checked_name,
     file_digest,
     layer_identity,
     layer_is_current,
@@ -78,7 +79,6 @@ EVALUATE_BATCH = 4
 """Frames per ``PosableBody.evaluate_many`` call in a chunk: ~10 MB of float64 points at level 5, within the
 batch sizes that cost no more a frame than single frames (docs/results.md)."""
 LOCK_NAME = ".bake.lock"
-TAKE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_-]*$")
 _TEMP_MARK = ".tmp-"
 """The marker :func:`pipeline.asset.atomic_path` puts in temporary names (so stale ones are found)."""
 
@@ -470,8 +470,7 @@ def make_plan(asset: str | os.PathLike[str], motion_path: str | os.PathLike[str]
     from pipeline.usd.cage import read_cage
 
     take = options.take
-    if not TAKE_NAME.match(take or ""):
-        raise InputError("--take", f"a take name is letters, digits, '_' and '-' (it names files), got {take!r}")
+    checked_name(take, "--take")
     layout, _ = open_asset(asset)
     settings = asset_settings(layout)
     motion_path = Path(motion_path)

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import struct
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ import numpy as np
 from pipeline.asset import (
     AssetLayout,
     Provenance,
+    checked_name,
     file_digest,
     layer_identity,
     layer_is_current,
@@ -69,9 +70,14 @@ class ComposeConfig:
     edit_name: str | None = None
     usdz: bool = False
 
+    def __post_init__(self) -> None:
+        checked_name(self.selection, "--selection", identifier=True)
+        if self.edit_name is not None:
+            checked_name(self.edit_name, "--as")
+
     def as_dict(self) -> dict[str, Any]:
-        return {"method": self.method, "k": self.k, "selection": self.selection, "edits": dict(sorted(
-            self.edits.items())), "girth": self.girth, "edit_name": self.edit_name, "usdz": self.usdz}
+        """The provenance stamp's config: every field."""
+        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -90,7 +96,7 @@ def output_folder(layout: AssetLayout, config: ComposeConfig) -> Path:
     if config.edits or config.girth is not None:
         if not config.edit_name:
             raise InputError("--as", "an edited body needs a name for its folder (posable compose --as NAME)")
-        return layout.root / "edits" / config.edit_name
+        return layout.edit_dir(config.edit_name)
     return layout.root
 
 
@@ -185,7 +191,9 @@ def _bake_pose(folder: Path, body: Any, joint_paths: tuple[str, ...], item: Pose
 
 def _pose_files(folder: Path, name: str) -> tuple[Path, Path, Path]:
     """A variant's pose layer, displacement atlas and renderer texture (the layer is written last)."""
-    return folder / "poses" / f"{name}.usdc", folder / "poses" / f"{name}.exr", folder / "poses" / f"{name}.tex.exr"
+    poses = folder / "poses"
+    name = checked_name(name, f"variant {name!r}", identifier=True)
+    return poses / f"{name}.usdc", poses / f"{name}.exr", poses / f"{name}.tex.exr"
 
 
 def _pose_provenance(folder: Path, name: str, prov: Provenance) -> Provenance:

@@ -30,7 +30,7 @@ template), for the evaluation and the pictures.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -68,9 +68,8 @@ class DisplaceConfig:
     min_coverage: float = 0.3
 
     def as_dict(self) -> dict[str, Any]:
-        return {"level": self.level, "max_distance_fraction": self.max_distance_fraction,
-                "min_facing_cosine": self.min_facing_cosine, "ramp_rings": self.ramp_rings,
-                "min_coverage": self.min_coverage}
+        """The provenance stamp's config: every field."""
+        return asdict(self)
 
 
 @dataclass(frozen=True)

@@ -9,8 +9,7 @@ SkelAnimation per scan, the local marker positions and the solve report.
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -64,7 +63,7 @@ class SolveConfig:
     def as_dict(self) -> dict:
         # "skin" names the blended model's form, so a rig of another form is not taken for current.
         skin = {"skin": SKIN_MODEL} if self.markers == "blended" else {}
-        return {**dataclasses.asdict(self), **skin}
+        return {**asdict(self), **skin}
 
 
 def loss_of(name: str | None) -> str | None:

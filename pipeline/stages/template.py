@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -99,11 +99,8 @@ class TemplateConfig:
     refit_min_measured: float = 0.5
 
     def as_dict(self) -> dict[str, Any]:
-        return {"fit_level": self.fit_level, "iterations": self.iterations, "max_distance_m": self.max_distance_m,
-                "membrane": self.membrane, "atlas_level": self.atlas_level, "atlas_gutter": self.atlas_gutter,
-                "refit": self.refit, "refit_level": self.refit_level,
-                "refit_max_distance_fraction": self.refit_max_distance_fraction,
-                "refit_ramp_rings": self.refit_ramp_rings, "refit_min_measured": self.refit_min_measured}
+        """The provenance stamp's config: every field."""
+        return asdict(self)
 
 
 def fit_template(spec: CageSpec, joint_paths: Sequence[str], bind: np.ndarray, scan_vertices: np.ndarray,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +26,7 @@ import numpy as np
 import tomli_w
 
 from pipeline import __version__
-from pipeline.asset import write_text_atomically
+from pipeline.asset import checked_output_folder, write_text_atomically
 from pipeline.core.markerfind import boundary_vertices
 from pipeline.errors import InputError
 from pipeline.executor import Executor, SerialExecutor, failures
@@ -147,19 +148,32 @@ def _scan_one(job: ScanJob) -> dict[str, Any]:
             "joint_names": sorted(joints)}
 
 
+def is_virtual_session(folder: str | os.PathLike[str]) -> bool:
+    """True for a folder ``posable synth`` wrote: its ``session.toml`` records the synth run (a ``[synth]`` table
+    with the ``posable`` version), whatever the folder is called."""
+    path = Path(folder) / "session.toml"
+    try:
+        record = tomllib.loads(path.read_text(encoding="utf-8")).get("synth")
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return False
+    return isinstance(record, dict) and isinstance(record.get("posable"), str)
+
+
 def synthesize(root: str | os.PathLike[str], preset: str = DEFAULT_PRESET, seed: int = 0,
                morph: dict[str, float] | None = None, executor: Executor | None = None,
-               only: tuple[str, ...] | None = None) -> dict[str, Any]:
+               only: tuple[str, ...] | None = None, force: bool = False) -> dict[str, Any]:
     """Write a complete virtual session into ``root``; returns a summary (sizes, marker counts).
 
     ``preset`` is ``"quick"`` or ``"paper"``; ``morph`` the subject's body shape
     (:func:`pipeline.synth.subject.parse_morph`). ``only`` restricts the scans to those names
-    (the reference scan is always kept): a small session for tests. Existing files are replaced.
+    (the reference scan is always kept): a small session for tests. ``root`` must be new, empty or a virtual
+    session (:func:`is_virtual_session`), whose files are replaced; anything else is someone's work and is refused
+    unless ``force``.
     """
     if preset not in PRESETS:
         raise InputError("--preset", f"unknown preset '{preset}' (known: {', '.join(PRESETS)})")
     spec = PRESETS[preset]
-    out = Path(root).resolve()
+    out = checked_output_folder(root, is_virtual_session, "a virtual session of posable synth", force)
     executor = executor or SerialExecutor()
     subject = load_subject(morph or {})
     rng = np.random.default_rng(seed)
@@ -176,6 +190,8 @@ def synthesize(root: str | os.PathLike[str], preset: str = DEFAULT_PRESET, seed:
     keep = [i for i, s in enumerate(full_plan) if only is None or s.name in only or s.dataset == "reference"]
     plan = [full_plan[i] for i in keep]
     heldout = heldout_poses(preset, spec.heldout, rng)
+    # session.toml first: it records that the folder is synth's, so a rerun after a crash may write into it again.
+    _write_session_toml(out / "session.toml", preset, seed, subject, spec, plan)
 
     jobs = []
     for i, planned in zip(keep, plan, strict=True):
@@ -188,7 +204,6 @@ def synthesize(root: str | os.PathLike[str], preset: str = DEFAULT_PRESET, seed:
 
     _write_markerset(out / "markerset.toml", placement, spec.dot_radius)
     _write_reference_labels(out / "labels" / "reference.csv", placement, summaries[0])
-    _write_session_toml(out / "session.toml", preset, seed, subject, spec, plan)
     # Held-out poses and the motion take are motion capture: markers on both arms (docs/virtual-session.md).
     mocap = placement.with_mirrored_twins(subject.triangles, subject.mirror)
     _write_truth(out / "truth", preset, seed, subject, placement, mocap, plan, heldout, summaries[0]["joint_names"])

@@ -10,7 +10,10 @@ runs them too:
   pose's atlas beside it (``poses/<pose>.exr``) holds the ``displacement`` and ``coverage`` channels;
 - ``posable:SkeletonBindings``: the cage's skeleton relationship names a Skeleton, its joint indices address
   that Skeleton's joints, and the Skeleton's animation source is a SkelAnimation over the same joints;
-- ``posable:Provenance``: the root layer carries posable's provenance stamp.
+- ``posable:Provenance``: the root layer carries posable's provenance stamp;
+- ``posable:NoMachinePaths``: no layer the asset uses (every variant's, its clips') names a file by an absolute path
+  of the machine that built it: composition arcs and asset-valued attributes are relative, and no metadata string
+  (provenance, custom data) is an absolute path that exists here or lies in the asset's folder.
 
 Variants are visited on a second stage over the same root layer, with selections authored in that stage's
 own session layer, so validating never edits the stage it was given.
@@ -18,6 +21,7 @@ own session layer, so validating never edits the stage it was given.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -193,11 +197,83 @@ def check_provenance(stage: Any, time_range: Any = None) -> list[Any]:
     return []
 
 
+_ARC_KEYS = {"references", "payload", "inheritPaths", "specializes", "subLayers", "subLayerOffsets", "variantSetNames",
+             "variantSelection"}
+"""Prim metadata that composes (its asset paths are the layer's composition dependencies, checked whole)."""
+_TEXT_TYPES = ("asset", "asset[]", "string", "string[]", "token[]")
+"""Attribute value types whose values may name files (others, such as points, are never walked)."""
+
+
+def _machine_path(text: str, roots: tuple[str, ...]) -> bool:
+    """True for a string that is an absolute path of this machine: it exists here, or lies under one of ``roots``
+    (the asset's folder), so a prim path such as ``/Body/Rig`` is not one."""
+    return os.path.isabs(text) and text.rstrip("/") != "" and (os.path.exists(text) or text.startswith(roots))
+
+
+def _absolute_paths(value: Any, where: str, roots: tuple[str, ...]) -> Iterator[str]:
+    """``where: value`` for every absolute asset path or machine path (:func:`_machine_path`) in ``value``."""
+    from pxr import Sdf
+
+    if isinstance(value, Sdf.AssetPath):
+        if value.path and os.path.isabs(value.path):
+            yield f"{where}: @{value.path}@"
+    elif isinstance(value, str):
+        if _machine_path(value, roots):
+            yield f"{where}: {value!r}"
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            yield from _absolute_paths(item, f"{where}.{key}", roots)
+    elif isinstance(value, list | tuple) or type(value).__name__ in ("AssetPathArray", "StringArray", "TokenArray"):
+        for i, item in enumerate(value):
+            yield from _absolute_paths(item, f"{where}[{i}]", roots)
+
+
+def layer_machine_paths(layer: Any, roots: tuple[str, ...]) -> list[str]:
+    """Where an Sdf ``layer`` names a file by an absolute path of this machine (module docstring), as
+    ``"<prim or key>: <value>"``; empty for a layer that travels to another machine whole."""
+    from pxr import Sdf
+
+    # The pseudo-root's metadata is the layer's own (customLayerData with the provenance, ...).
+    found = [f"composition arc: @{d}@" for d in layer.GetCompositionAssetDependencies() if os.path.isabs(d)]
+
+    def visit(path: Any) -> None:
+        spec = layer.GetObjectAtPath(path)
+        if isinstance(spec, Sdf.PrimSpec):
+            for key in set(spec.ListInfoKeys()) - _ARC_KEYS:
+                found.extend(_absolute_paths(spec.GetInfo(key), f"{path} {key}", roots))
+        elif isinstance(spec, Sdf.AttributeSpec) and str(spec.typeName) in _TEXT_TYPES:
+            if spec.HasDefaultValue():
+                found.extend(_absolute_paths(spec.default, str(path), roots))
+            for t in layer.ListTimeSamplesForPath(path):
+                found.extend(_absolute_paths(layer.QueryTimeSample(path, t), f"{path} at {t}", roots))
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    return found
+
+
+def check_machine_paths(stage: Any, time_range: Any = None) -> list[Any]:
+    from pxr import UsdUtils
+
+    if not is_composed_asset(stage):
+        return []
+    root = stage.GetRootLayer()
+    layers, _, _ = UsdUtils.ComputeAllDependencies(root.identifier)
+    folder = os.path.realpath(os.path.dirname(root.realPath)) if root.realPath else ""
+    roots = tuple(r for r in {folder, os.path.dirname(folder)} if r and r != "/")
+    errors = []
+    for layer in layers:
+        for finding in layer_machine_paths(layer, roots):
+            errors.append(_error("MachinePath", stage, "/", f"{layer.identifier}: {finding} (an absolute path of "
+                                                              "this machine: the asset would not travel)"))
+    return errors
+
+
 VALIDATORS: dict[str, tuple[Callable[..., list[Any]], str]] = {
     "posable:PoseVariantTopology": (check_variant_topology, "render points match the topology in every pose"),
     "posable:DisplacementTextures": (check_textures, "every pose's displacement texture resolves, EXR atlases"),
     "posable:SkeletonBindings": (check_skeleton_bindings, "the cage's skeleton binding and animation are whole"),
     "posable:Provenance": (check_provenance, "the root layer carries posable's provenance"),
+    "posable:NoMachinePaths": (check_machine_paths, "no layer names a file by an absolute path of this machine"),
 }
 
 _REGISTERED = False
