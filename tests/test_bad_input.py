@@ -40,10 +40,8 @@ SESSION_CASES = {
     "ply_truncated": Case("scans/reference.ply", ("cannot read mesh", "element 'face'", "early end-of-file"), BOUND),
     "ply_garbage": Case("scans/reference.ply", ("not a PLY file",), BOUND),
     "ply_no_colours": Case("scans/reference.ply", ("no vertex colours",), BOUND),
-    "ply_nan_vertex": Case("scans/reference.ply", ("NaN or infinite", "first: vertex 7)"), BOUND),
-    "ply_infinite_vertex": Case("scans/reference.ply", ("NaN or infinite", "first: vertex 11)"), BOUND),
-    "ply_zero_area_face": Case("scans/reference.ply", ("1 faces have zero area", "first: face 241,"), BOUND),
-    "ply_duplicate_face": Case("scans/reference.ply", ("1 faces are duplicates",), BOUND),
+    "ply_no_faces_left": Case("scans/reference.ply", ("no faces left: all 241 are defective (241 zero-area faces)",),
+                              BOUND),  # NaN vertices, zero-area and duplicate faces alone are mended
     "units_mm_as_metres": Case(
         "scans/reference.ply", ("in the declared units 'm'", "millimetres", "fix 'units' in session.toml"), BOUND
     ),

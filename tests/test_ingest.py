@@ -83,10 +83,11 @@ def _colourless(path):
     trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(path)
 
 
-def _nan_vertex(path):
+def _every_face_degenerate(path):  # NaN vertices and duplicate faces are mended (tests/test_mesh_repair.py)
     mesh = _scan_mesh(0)
-    mesh.vertices[5] = np.nan
-    mesh.export(path)
+    faces = mesh.faces.copy()
+    faces[:, 2] = faces[:, 1]
+    trimesh.Trimesh(mesh.vertices, faces, process=False, vertex_colors=mesh.visual.vertex_colors).export(path)
 
 
 def _millimetres(path):
@@ -103,19 +104,12 @@ def _obj_without_faces(path):
     path.with_suffix(".obj").write_text("v 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 0 1 0 0 0 1\n")
 
 
-def _duplicate_faces(path):
-    mesh = _scan_mesh(0)
-    trimesh.Trimesh(mesh.vertices, np.vstack([mesh.faces, mesh.faces[:3]]), process=False,
-                    vertex_colors=mesh.visual.vertex_colors).export(path)
-
-
 @pytest.mark.parametrize(("spoil", "expected"), [
     (_colourless, "no vertex colours"),
-    (_nan_vertex, "NaN or infinite"),
+    (_every_face_degenerate, "no faces left: all 288 are defective (288 zero-area faces)"),
     (_millimetres, "millimetres"),
     (_truncated, "cannot read mesh"),
     (_obj_without_faces, "no faces"),
-    (_duplicate_faces, "3 faces are duplicates"),
 ])
 def test_bad_scan_fails_alone(tmp_path, spoil, expected):
     session = _session(tmp_path / "s")

@@ -204,26 +204,14 @@ def write_cases(out: Path, base: Base) -> list[tuple[str, str]]:
     case(
         "ply_no_colours", "the scan PLY has no red, green, blue vertex properties", scan=ply_bytes(p, f, None, comments)
     )
-    nan = p.copy()
-    nan[7, 1] = np.nan
-    case("ply_nan_vertex", "vertex 7 of the scan has a NaN coordinate", scan=ply_bytes(nan, f, c, comments))
-    inf = p.copy()
-    inf[11, 0] = np.inf
-    case("ply_infinite_vertex", "vertex 11 of the scan has an infinite coordinate", scan=ply_bytes(inf, f, c, comments))
-    # A sliver: a new vertex on the midpoint of face 0's first edge, and a face through the edge and it.
-    a, b = f[0, 0], f[0, 1]
-    sliver_p = np.vstack([p, (p[a] + p[b]) / 2])
-    sliver_c = np.vstack([c, c[a]])
-    sliver_f = np.vstack([f, [[a, b, len(p)]]])
+    # NaN vertices, zero-area and duplicate faces are mended, not refused (tests/test_mesh_repair.py); a scan
+    # whose every face is defective is still bad input.
+    flat = np.array(f).copy()
+    flat[:, 2] = flat[:, 1]
     case(
-        "ply_zero_area_face",
-        f"the scan's last face (face {len(f)}) has collinear corners (zero area)",
-        scan=ply_bytes(sliver_p, sliver_f, sliver_c, comments),
-    )
-    case(
-        "ply_duplicate_face",
-        f"the scan's last face (face {len(f)}) repeats face 3 with its corners rotated",
-        scan=ply_bytes(p, np.vstack([f, np.roll(f[3], 1)]), c, comments),
+        "ply_no_faces_left",
+        f"every face of the scan repeats a corner (all {len(f)} have zero area)",
+        scan=ply_bytes(p, flat, c, comments),
     )
     case(
         "units_mm_as_metres",

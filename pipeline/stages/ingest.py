@@ -14,6 +14,7 @@ import numpy as np
 
 from pipeline.asset import Provenance, file_digest, layer_is_current, save_stage_atomically
 from pipeline.builder import StageContext, StageReport
+from pipeline.core.meshrepair import MeshRepair, dropped_faces, repair_faces, repair_summary, stand_ins
 from pipeline.errors import InputError
 from pipeline.executor import failures
 from pipeline.formats.meshes import read_scan_mesh
@@ -22,8 +23,8 @@ from pipeline.session import ScanSpec
 NAME = "ingest"
 BODY_SIZE_RANGE_M = (0.2, 4.0)
 """The largest extent of a scan of (part of) a person, metres; 100x off means wrong units."""
-ZERO_HEIGHT = 1e-6
-"""A face lower than this times the largest coordinate has zero area (float32 resolves about 6e-8)."""
+MIN_BODY_POINTS = 50
+"""Fewer vertices on usable faces than this cannot be a scan of (part of) a person."""
 
 
 @dataclass(frozen=True)
@@ -36,52 +37,48 @@ class IngestJob:
 
 
 def checked_scan(path: Path, points: np.ndarray, faces: np.ndarray, colours: np.ndarray | None,
-                 metres_per_unit: float, units: str) -> None:
-    """Raise an InputError naming ``path`` if a scan is unusable (see docs/file-formats.md)."""
+                 metres_per_unit: float, units: str) -> MeshRepair:
+    """The scan's defects mended (:func:`pipeline.core.meshrepair.repair_faces`: the faces kept and a count per
+    defect); raise an InputError naming ``path`` if what is left cannot be a body (see docs/file-formats.md)."""
     if len(points) == 0:
         raise InputError(path, "the scan has no vertices")
     if len(faces) == 0:
         raise InputError(path, "the scan has no faces (a range scan must be a mesh)")
     if colours is None:
         raise InputError(path, "the scan has no vertex colours (needed to find the markers)")
-    bad = ~np.isfinite(points).all(axis=1)
-    if bad.any():
-        raise InputError(path, f"{int(bad.sum())} vertices are NaN or infinite (first: vertex {int(np.argmax(bad))})")
     if faces.min() < 0 or faces.max() >= len(points):
         raise InputError(path, f"face indices out of range 0..{len(points) - 1}")
-    corners = points[faces]
-    area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-    longest = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
-    # Zero area within the coordinates' precision: a face whose height (area2 / longest edge) is under
-    # ~8 float32 steps of the largest coordinate has collinear or coincident corners, its normal is noise.
-    degenerate = area2 <= ZERO_HEIGHT * max(float(np.abs(points).max()), 1e-30) * longest
-    if degenerate.any():
-        first = int(np.argmax(degenerate))
-        raise InputError(path, f"{int(degenerate.sum())} faces have zero area (first: face {first}, its corners are "
-                               "collinear or coincident)")
-    unique = np.unique(np.sort(faces, axis=1), axis=0)
-    if len(unique) != len(faces):
-        raise InputError(path, f"{len(faces) - len(unique)} faces are duplicates of others")
-    size = float(np.ptp(points, axis=0).max()) * metres_per_unit
+    repair = repair_faces(points, faces)
+    if len(repair.faces) == 0:
+        raise InputError(path, f"no faces left: all {len(faces)} are defective ({dropped_faces(repair.counts)})")
+    used = np.unique(repair.faces)
+    if len(used) < MIN_BODY_POINTS:
+        raise InputError(path, f"only {len(used)} vertices are on usable faces (a body needs at least "
+                               f"{MIN_BODY_POINTS})")
+    size = float(np.ptp(points[used], axis=0).max()) * metres_per_unit
     lo, hi = BODY_SIZE_RANGE_M
     if size > 10 * hi or size < lo / 10:
         hint = "the scan looks like it is in millimetres or centimetres" if size > hi else "the scan looks too small"
         raise InputError(path, f"scan is {size:.3g} m across in the declared units '{units}'; {hint} "
                                f"(expected {lo}-{hi} m): fix 'units' in session.toml")
+    return repair
 
 
 def _ingest_one(job: IngestJob) -> dict:
     from pipeline.usd.scans import scan_stage
 
     source = read_scan_mesh(job.scan.file)
-    checked_scan(job.scan.file, source.points, source.faces, source.colours, job.metres_per_unit, job.units)
+    repair = checked_scan(job.scan.file, source.points, source.faces, source.colours, job.metres_per_unit, job.units)
+    like = stand_ins(source.points)  # a NaN vertex keeps its index, unreferenced, as a copy of a finite neighbour
+    points, faces, colours = source.points[like], repair.faces, source.colours[like]
     metadata = {"name": job.scan.name, "dataset": job.scan.dataset, "source": job.scan.file.name,
                 "sourceDigest": file_digest(job.scan.file), "units": job.units, **job.scanner}
+    metadata["repairs"] = dict(repair.counts)
     if job.scan.date:
         metadata["date"] = job.scan.date
-    stage = scan_stage(job.scan.name, source.points * job.metres_per_unit, source.faces, source.colours, metadata)
+    stage = scan_stage(job.scan.name, points * job.metres_per_unit, faces, colours, metadata)
     save_stage_atomically(stage, job.layer, _provenance(job))
-    return {"scan": job.scan.name, "points": len(source.points), "faces": len(source.faces)}
+    return {"scan": job.scan.name, "points": len(points), "faces": len(faces), "repairs": dict(repair.counts)}
 
 
 def _provenance(job: IngestJob) -> Provenance:
@@ -102,5 +99,8 @@ def run(context: StageContext) -> StageReport:
         raise InputError(errors[0].where, errors[0].what + more)
     skipped = len(jobs) - len(todo)
     points = sum(o.value["points"] for o in outcomes)
+    repairs = {o.value["scan"]: o.value["repairs"] for o in outcomes}
+    mended = repair_summary(list(repairs.values()))
     return StageReport(NAME, "ran" if todo else "skipped",
-                       f"{len(todo)} scans written ({points} points), {skipped} up to date")
+                       f"{len(todo)} scans written ({points} points), {skipped} up to date"
+                       + (f"; {mended}" if mended else ""), details={"repairs": repairs} if repairs else None)
