@@ -171,3 +171,14 @@ def test_a_scan_with_nothing_usable_left_is_refused(tmp_path):
         checked_scan(tmp_path / "s.ply", points * 50, faces[:4], colours, 1.0, "m")
     repair = checked_scan(tmp_path / "s.ply", points * 50, np.vstack([faces, flat]), colours, 1.0, "m")
     assert repair.counts["zeroAreaFaces"] == 242 and len(repair.faces) == 242
+
+
+def test_unwelded_views_within_reach_are_one_piece():
+    """A scan's views are not welded: two grids side by side, 1 cm apart, are one body piece, not two."""
+    points, faces = _grid(12)
+    second = points + np.array([0.12, 0.0, 0.0])  # the first grid spans 0 .. 0.11 m
+    both_points = np.vstack([points, second])
+    both_faces = np.vstack([faces, faces[:20] + len(points)])  # a small strip of the second view
+    assert len(np.unique(face_pieces(both_faces, len(both_points)))) == 2
+    assert len(np.unique(face_pieces(both_faces, len(both_points), both_points, 0.03))) == 1
+    assert repair_faces(both_points, both_faces, keep_largest_piece=True).dropped_faces == 0

@@ -9,8 +9,9 @@ Defects, in the order they are mended (each face is counted under the first that
 - ``nonFiniteFaces``: faces with a NaN or infinite corner (``nonFiniteVertices`` counts those vertices);
 - ``zeroAreaFaces``: collinear or coincident corners, within the coordinates' precision;
 - ``duplicateFaces``: the same three vertices as an earlier face, in any order or orientation;
-- ``smallPieceFaces``: faces of connected pieces other than the body, when :func:`repair_faces` is asked to keep
-  only the largest piece and the others are small (a turntable, a stool, stray points);
+- ``smallPieceFaces``: faces of pieces other than the body, when :func:`repair_faces` is asked to keep only the
+  largest piece and the others are small (a turntable, a stool, a stray fragment); a piece is faces connected
+  through shared vertices or lying within :data:`PIECE_REACH_EDGES` median edges of each other;
 
 and, counted but not mended: ``nonManifoldEdges`` (edges of more than two kept faces) and
 ``unreferencedVertices`` (finite vertices no kept face uses, stray points included).
@@ -27,6 +28,8 @@ ZERO_HEIGHT = 1e-6
 """A face lower than this times the largest coordinate has zero area (float32 resolves about 6e-8)."""
 SMALL_PIECE_FRACTION = 0.1
 """Pieces other than the largest are dropped only when together they hold less than this fraction of the faces."""
+PIECE_REACH_EDGES = 3.0
+"""Faces within this many median edge lengths of each other are one piece (unwelded views, holes' rims)."""
 
 COUNTS = ("nonFiniteVertices", "nonFiniteFaces", "zeroAreaFaces", "duplicateFaces", "smallPieceFaces",
           "smallPieces", "nonManifoldEdges", "unreferencedVertices")
@@ -59,19 +62,27 @@ def zero_area(points: NDArray[np.float64], faces: NDArray[np.int64]) -> NDArray[
         return ~(area2 > ZERO_HEIGHT * scale * longest)
 
 
-def face_pieces(faces: NDArray[np.int64], n_points: int) -> NDArray[np.int64]:
-    """``(F,)`` the connected piece of each face (faces sharing a vertex are connected), numbered from 0."""
+def face_pieces(faces: NDArray[np.int64], n_points: int, points: NDArray[np.float64] | None = None,
+                reach: float = 0.0) -> NDArray[np.int64]:
+    """``(F,)`` the connected piece of each face, numbered from 0: faces sharing a vertex are connected, and with
+    ``points`` and ``reach > 0`` also faces with vertices within ``reach`` of each other (a scan's views are not
+    welded, and a hole's rim is near the other side: pieces of one body lie within a few samples of each other)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
 
     if len(faces) == 0:
         return np.zeros(0, np.int64)
-    rows = np.repeat(np.arange(len(faces)), 3)
-    # face -- vertex incidence, as one graph of F + N nodes: a face's piece is its node's component
-    graph = coo_matrix((np.ones(len(rows)), (rows, len(faces) + faces.ravel())),
-                       shape=(len(faces) + n_points, len(faces) + n_points))
+    rows = np.repeat(np.arange(len(faces)), 3) + n_points
+    cols = faces.ravel()
+    if points is not None and reach > 0:
+        used = np.unique(faces)
+        pairs = cKDTree(points[used]).query_pairs(reach, output_type="ndarray")
+        rows, cols = np.r_[rows, used[pairs[:, 0]]], np.r_[cols, used[pairs[:, 1]]]
+    # vertices and faces as one graph of N + F nodes: a face's piece is its node's component
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(faces) + n_points, len(faces) + n_points))
     _, label = connected_components(graph, directed=False)
-    _, piece = np.unique(label[: len(faces)], return_inverse=True)
+    _, piece = np.unique(label[n_points:], return_inverse=True)
     return piece.astype(np.int64)
 
 
@@ -109,7 +120,10 @@ def repair_faces(points: NDArray[np.float64], faces: NDArray[np.int64], keep_lar
 
     if keep_largest_piece and kept.any():
         candidates = np.flatnonzero(kept)
-        piece = face_pieces(faces[candidates], len(points))
+        kept_faces = faces[candidates]
+        edges = points[kept_faces] - points[np.roll(kept_faces, 1, axis=1)]
+        reach = PIECE_REACH_EDGES * float(np.median(np.linalg.norm(edges, axis=2)))
+        piece = face_pieces(kept_faces, len(points), points, reach)
         sizes = np.bincount(piece)
         largest = int(np.argmax(sizes))
         if len(sizes) > 1 and len(candidates) - sizes[largest] < SMALL_PIECE_FRACTION * len(candidates):
