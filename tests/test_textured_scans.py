@@ -230,3 +230,18 @@ def test_glb_with_base_colour_texture(reference, tmp_path):
     (tmp_path / "bad.glb").write_bytes((tmp_path / "scan.glb").read_bytes()[:-100])
     with pytest.raises(InputError, match=r"bad\.glb: the file is cut off"):
         read_scan_mesh(tmp_path / "bad.glb")
+
+
+def test_damaged_texture_and_unknown_material_are_input_errors(tmp_path):
+    points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]])
+    faces = np.array([[0, 1, 2]])
+    write_textured_obj(tmp_path / "s.obj", points, faces, np.full((3, 3), 100, np.uint8))
+    mesh = read_scan_mesh(tmp_path / "s.obj")
+    np.testing.assert_array_equal(mesh.colours, np.full((3, 3), 100))
+    (tmp_path / "s_0.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4)
+    with pytest.raises(InputError, match=r"s_0\.png: cannot read texture"):
+        read_scan_mesh(tmp_path / "s.obj")
+    text = (tmp_path / "s.obj").read_text().replace("usemtl skin0", "usemtl nosuch")
+    (tmp_path / "s.obj").write_text(text)
+    with pytest.raises(InputError, match=r"s\.obj:\d+: material 'nosuch' is not in the material library"):
+        read_scan_mesh(tmp_path / "s.obj")
