@@ -37,7 +37,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     morph = parse_morph(args.morph) if args.morph else {}
     started = time.perf_counter()
-    summary = synthesize(args.session, args.preset, args.seed, morph, make_executor(args.workers), force=args.force)
+    summary = synthesize(args.session, args.preset, args.seed, morph, make_executor(args.workers), force=args.force,
+                         frame=args.export)
     seconds = time.perf_counter() - started
     points = list(summary["points_per_scan"].values())
     table = Table(title=f"virtual session {summary['root']}")
@@ -386,12 +387,11 @@ class _Choices(Sequence[str]):
 
 def build_parser() -> argparse.ArgumentParser:
     # Choices and defaults are read from the modules that own them (light ones: no kernels are imported here).
-    from pipeline.body import METHODS
-    from pipeline.body.edits import BONES
+    from pipeline.body import BONES, METHODS
     from pipeline.stages.bake import DEFAULT_CHUNK, BakeOptions
     from pipeline.stages.compose import ComposeConfig
     from pipeline.stages.solve import MARKER_MODELS, SolveConfig
-    from pipeline.synth.presets import DEFAULT_PRESET, PRESETS
+    from pipeline.synth.presets import DEFAULT_PRESET, FRAMES, PRESETS
 
     compose, solve = ComposeConfig(), SolveConfig()
     parser = argparse.ArgumentParser(
@@ -436,6 +436,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     p.add_argument("--morph", default="", metavar="K=V,...",
                    help="body shape, MakeHuman macros in [0, 1], e.g. muscle=0.8,weight=0.3")
+    p.add_argument("--export", choices=FRAMES, default=FRAMES[0],
+                   help="posable: scans in posable's frame (metres, Y up); studio: as a studio's scanner writes "
+                        "them (Z up, millimetres, turned 35 degrees, 1.5 m off the origin); truth/ stays in posable's")
     force(p, "SESSION")
     workers(p)
 

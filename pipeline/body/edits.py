@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.body import BONES
 from pipeline.body.data import DATASETS, BodyData
 from pipeline.core.cage import influence_matrix
 from pipeline.core.kinematics import Kinematics
@@ -21,15 +22,6 @@ from pipeline.core.kinematics import frames as kinematic_frames
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-BONES: Mapping[str, tuple[str, bool]] = {
-    "clavicle": ("shoulder", True),
-    "upper_arm": ("elbow", True),
-    "forearm": ("wrist", True),
-    "hand": ("hand", True),
-    "spine": ("abdomen", False),
-}
-"""Editable bones (``edits={"<bone>_length": metres}``): the joint at the bone's end, whose translation from its
-parent is the bone, and whether it is sided (``l_``/``r_``, edited together)."""
 GIRTH_REGIONS = DATASETS
 """Keys of a per-region ``girth``: a control point takes the mean factor of its faces' data sets."""
 
