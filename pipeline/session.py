@@ -27,7 +27,7 @@ from pipeline.specs.templates import SKELETON_TEMPLATE, load_joint_graph, read_t
 SESSION_FILE = "session.toml"
 SESSION_FORMAT = 1
 SCAN_DATASETS = ("reference", *DATASETS)
-UNITS_TO_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+UNITS_TO_METRES = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 
 
 def _identifier(value: str) -> str:
@@ -75,7 +75,9 @@ class SessionModel(_Strict):
     format: Literal[1]
     name: str
     subject: str
-    units: Literal["m", "cm", "mm"]
+    units: Literal["m", "dm", "cm", "mm", "in"]
+    up: Literal["+x", "-x", "+y", "-y", "+z", "-z"] | None = None
+    front: Literal["+x", "-x", "+y", "-y", "+z", "-z"] | None = None
     reference_scan: Name
     markerset: str = "markerset.toml"
     scanner: ScannerModel
@@ -85,6 +87,12 @@ class SessionModel(_Strict):
     # A session handed over by someone else must not read the machine's other files into an asset: its files stay
     # inside its folder unless its author says otherwise.
     allow_outside: bool = False
+
+    @model_validator(mode="after")
+    def _up_across_front(self) -> SessionModel:
+        if self.up is not None and self.front is not None and self.up[1] == self.front[1]:
+            raise ValueError(f"key 'front': the scanner's front ({self.front!r}) must be across its up ({self.up!r})")
+        return self
 
     @model_validator(mode="after")
     def _paths_inside(self) -> SessionModel:
@@ -205,6 +213,10 @@ class Session:
     markerset: MarkerSet
     poses: dict[str, dict[str, float]]
     synth: dict[str, Any]
+    up: str | None = None
+    """The scanner axis that points up ("+z"), when the session says; None: found from the reference labels."""
+    front: str | None = None
+    """The scanner axis the subject faces in the reference scan, when the session says."""
 
     @property
     def metres_per_unit(self) -> float:
@@ -299,7 +311,7 @@ def load_session(folder: str | Path) -> Session:
         root=root, name=model.name, subject=model.subject, units=model.units,
         reference_scan=model.reference_scan,
         scanner=ScannerSpec(sc.model, sc.heads, sc.pitch_horizontal_mm, sc.pitch_vertical_mm, sc.noise_mm),
-        scans=tuple(scans), markerset=markerset, poses=poses, synth=dict(model.synth),
+        scans=tuple(scans), markerset=markerset, poses=poses, synth=dict(model.synth), up=model.up, front=model.front,
     )
 
 

@@ -56,8 +56,8 @@ SESSION_CASES = {
     ),
     "markerset_unknown_joint": Case("markerset.toml", ("key 'markers[0].joint'", "unknown joint 'pelvis'")),
     "labels_duplicate": Case(
-        "labels/reference.csv:3", ("marker 'PELV01' is labelled twice",), (*BOUND, "scans/reference.usdc")
-    ),  # ingest ran; markers wrote nothing
+        "labels/reference.csv:3", ("marker 'PELV01' is labelled twice",), BOUND
+    ),  # ingest reads the reference labels first (the scanner's frame, docs/design.md): nothing written
 }
 
 BAKE_CASES = {

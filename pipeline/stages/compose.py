@@ -303,13 +303,23 @@ def run(context: StageContext, config: ComposeConfig | None = None) -> StageRepo
     usdz = usdz_path(layout, folder) if config.usdz else None
     if usdz is not None:  # a package is current only when made after the interface it holds (composed_is_current)
         usdz.unlink(missing_ok=True)
+    to_posable = _scanner_to_posable(layout.scan_layer(context.session.reference_scan))
     save_stage_atomically(interface_layer(context.session.name, names, config.selection, np.array([lo, hi]),
-                                          __version__), interface, prov)
+                                          __version__, to_posable), interface, prov)
     if usdz is not None:
         package_usdz(interface, usdz)
     report["seconds"] = round(time.perf_counter() - started, 2)  # in the report only: layers stay deterministic
     return StageReport(NAME, "ran", f"{len(items)} pose variants baked by {config.method} (k = {config.k}) at level "
                                     f"{body.level} into {interface.relative_to(layout.root)}", details=report)
+
+
+def _scanner_to_posable(reference_layer: Path) -> np.ndarray | None:
+    """The ``(4, 4)`` transform ingest applied to the scans, as it recorded it in the reference scan's layer (None:
+    a layer from before it was recorded)."""
+    from pipeline.usd.scans import read_scan_metadata
+
+    recorded = read_scan_metadata(reference_layer).get("scannerToPosable")
+    return None if recorded is None else np.array(list(recorded), dtype=np.float64).reshape(4, 4)
 
 
 def package_usdz(interface: Path, target: Path) -> None:

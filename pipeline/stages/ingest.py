@@ -15,10 +15,11 @@ import numpy as np
 from pipeline.asset import Provenance, file_digest, layer_is_current, save_stage_atomically
 from pipeline.builder import StageContext, StageReport
 from pipeline.core.meshrepair import MeshRepair, dropped_faces, repair_faces, repair_summary, stand_ins
+from pipeline.core.subjectframe import SubjectFrame, describe
 from pipeline.errors import InputError
 from pipeline.executor import failures
 from pipeline.formats.meshes import read_scan_mesh
-from pipeline.session import ScanSpec
+from pipeline.session import ScanSpec, Session
 
 NAME = "ingest"
 BODY_SIZE_RANGE_M = (0.2, 4.0)
@@ -34,6 +35,8 @@ class IngestJob:
     units: str
     metres_per_unit: float
     scanner: dict
+    frame: tuple[float, ...] | None = None
+    """The scanner-to-posable matrix, row-major ``(16,)`` (:func:`scanner_frame`); None: only the units."""
 
 
 def checked_scan(path: Path, points: np.ndarray, faces: np.ndarray, colours: np.ndarray | None,
@@ -76,31 +79,166 @@ def _ingest_one(job: IngestJob) -> dict:
     metadata["repairs"] = dict(repair.counts)
     if job.scan.date:
         metadata["date"] = job.scan.date
-    stage = scan_stage(job.scan.name, points * job.metres_per_unit, faces, colours, metadata)
+    metadata["scannerToPosable"] = [float(v) for v in _matrix(job).ravel()]
+    metadata["sizeInUnits"] = float(np.ptp(points, axis=0).max())
+    if job.frame is None:  # posable's frame already: only the units, today's points bit for bit
+        stage = scan_stage(job.scan.name, points * job.metres_per_unit, faces, colours, metadata)
+    else:
+        matrix = _matrix(job)
+        stage = scan_stage(job.scan.name, points @ matrix[:3, :3].T + matrix[:3, 3], faces, colours, metadata)
     save_stage_atomically(stage, job.layer, _provenance(job))
     return {"scan": job.scan.name, "points": len(points), "faces": len(faces), "repairs": dict(repair.counts)}
 
 
+def _matrix(job: IngestJob) -> np.ndarray:
+    """The job's scanner-to-posable ``(4, 4)`` matrix: scanner units in, metres out."""
+    if job.frame is None:
+        return np.diag([job.metres_per_unit] * 3 + [1.0])
+    return np.array(job.frame, dtype=np.float64).reshape(4, 4)
+
+
 def _provenance(job: IngestJob) -> Provenance:
-    return Provenance(NAME, {"units": job.units, "scanner": job.scanner, "dataset": job.scan.dataset,
-                             "date": job.scan.date}, {job.scan.file.name: file_digest(job.scan.file)})
+    config = {"units": job.units, "scanner": job.scanner, "dataset": job.scan.dataset, "date": job.scan.date}
+    if job.frame is not None:  # absent in posable's frame, so those stamps stay as they were
+        config["scannerToPosable"] = list(job.frame)
+    return Provenance(NAME, config, {job.scan.file.name: file_digest(job.scan.file)})
 
 
 def run(context: StageContext) -> StageReport:
     session = context.session
     scanner = {"scanner": session.scanner.model, "pitchHorizontalMm": session.scanner.pitch_horizontal_mm,
                "pitchVerticalMm": session.scanner.pitch_vertical_mm}
-    jobs = [IngestJob(scan, context.layout.scan_layer(scan.name), session.units, session.metres_per_unit, scanner)
-            for scan in session.scans]
+    found, posables = scanner_frame(session)
+    frame = None if posables else tuple(float(v) for v in found.matrix.ravel())
+    jobs = [IngestJob(scan, context.layout.scan_layer(scan.name), session.units, session.metres_per_unit, scanner,
+                      frame) for scan in session.scans]
     todo = [job for job in jobs if not layer_is_current(job.layer, _provenance(job))]
     outcomes = context.executor.map(_ingest_one, todo, label=f"ingest {len(todo)} scans")
     if errors := failures(outcomes):
         more = f" ({len(errors) - 1} more scans failed)" if len(errors) > 1 else ""
         raise InputError(errors[0].where, errors[0].what + more)
+    check_sizes(session, {job.scan.name: _recorded_size(job.layer) for job in jobs})
     skipped = len(jobs) - len(todo)
     points = sum(o.value["points"] for o in outcomes)
     repairs = {o.value["scan"]: o.value["repairs"] for o in outcomes}
     mended = repair_summary(list(repairs.values()))
     return StageReport(NAME, "ran" if todo else "skipped",
-                       f"{len(todo)} scans written ({points} points), {skipped} up to date"
+                       f"{len(todo)} scans written ({points} points), {skipped} up to date; "
+                       f"frame: {frame_summary(found, posables, session)}"
                        + (f"; {mended}" if mended else ""), details={"repairs": repairs} if repairs else None)
+
+
+FRAME_SNAP_DEGREES = 2.0
+FRAME_SNAP_METRES = 0.2
+"""A fitted frame within these of posable's is posable's: only the units are converted (today's points, bit for
+bit), unless the session names ``up`` or ``front``. The rotation is good to a few hundredths of a degree, but the
+translation carries the markers' offset from their joints and the subject's proportions against the template's:
+the virtual subject, which stands where the template does, fits 12 cm off (its markers sit 6-24 cm above their
+joints' template positions). The solve places the skeleton at the markers wherever they are (paper §3.3)."""
+
+
+def template_joint_positions() -> dict[str, np.ndarray]:
+    """Each joint's rest position ``(3,)`` metres in posable's frame: the skeleton template's bone translations
+    chained from the base at the origin, every rotation zero (:func:`pipeline.core.kinematics.rest_origins`)."""
+    from pipeline.core import kinematics as kin
+    from pipeline.specs.skeleton import load_skeleton
+
+    model = kin.kinematic_model(load_skeleton())
+    glob = kin.global_vector(model, kin.Kinematics(model.default_translations, model.default_axes))
+    return dict(zip(model.names, kin.rest_origins(model, glob), strict=True))
+
+
+def scanner_frame(session: Session) -> tuple[SubjectFrame, bool]:
+    """The transform from the session's scanner frame to posable's (:mod:`pipeline.core.subjectframe`), fitted to
+    the reference scan's hand labels, and whether only the units are converted: the fit was within
+    :data:`FRAME_SNAP_DEGREES` and :data:`FRAME_SNAP_METRES` of posable's frame, or there are no reference labels
+    on three joints to fit (today's behaviour). An InputError names the reference scan's labels when their scale
+    disagrees with the declared units."""
+    from pipeline.core import subjectframe as sf
+
+    frame = fitted_frame(session)
+    given = session.up is not None or session.front is not None
+    if frame is None or (not given and sf.within(frame, FRAME_SNAP_DEGREES, FRAME_SNAP_METRES)):
+        return sf.units_only(session.metres_per_unit), True
+    return frame, False
+
+
+def fitted_frame(session: Session) -> SubjectFrame | None:
+    """The fit of :func:`scanner_frame` before any snapping; None without reference labels on three joints."""
+    from pipeline.core import subjectframe as sf
+    from pipeline.session import UNITS_TO_METRES, read_labels
+
+    reference = session.scan(session.reference_scan)
+    mpu = session.metres_per_unit
+    if reference.labels is None:
+        return None
+    labels = read_labels(reference.labels, session.markerset)
+    joints = template_joint_positions()
+    joint_of = {m.label: m.joint for m in session.markerset.markers}
+    names = sorted(labels)
+    index = {name: i for i, name in enumerate(names)}
+    pairs = np.array([(index[a], index[b]) for a, b in session.markerset.mirror_pairs if a in index and b in index],
+                     dtype=np.int64).reshape(-1, 2)
+    joint_names = sorted({joint_of[n] for n in names})
+    if len(joint_names) < 3:
+        return None
+    try:
+        frame = sf.fit_subject_frame(np.array([labels[n] for n in names]).reshape(-1, 3),
+                                     np.array([joints[joint_of[n]] for n in names]).reshape(-1, 3),
+                                     np.array([joint_names.index(joint_of[n]) for n in names], dtype=np.int64),
+                                     pairs, mpu, session.up, session.front)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise InputError(reference.labels, f"the reference scan's labels do not fix the scanner's frame ({exc}); "
+                                           "label markers on at least three joints") from None
+    if problem := sf.units_problem(frame.marker_scale, mpu, UNITS_TO_METRES):
+        raise InputError(reference.labels, f"reference scan '{reference.name}': {problem}, not '{session.units}' "
+                                           "as session.toml says: fix 'units'")
+    return frame
+
+
+SIZE_SLIPS = (10.0, 2.54, 25.4, 100.0, 1000.0)
+SIZE_TOLERANCE = 1.6
+"""A scan may be this many times larger or smaller than the reference scan (another pose, part of the body); the
+nearest unit slip, 2.54x, lies beyond it."""
+
+
+def _recorded_size(layer: Path) -> float | None:
+    """The scan's largest extent in the session's units, as ingest recorded it (None: an older layer)."""
+    from pipeline.usd.scans import read_scan_metadata
+
+    value = read_scan_metadata(layer).get("sizeInUnits")
+    return float(value) if value is not None else None
+
+
+def check_sizes(session: Session, sizes: dict[str, float | None]) -> None:
+    """Refuse a scan whose size (its largest extent, in the declared units) disagrees with the reference scan's by
+    about a unit slip (10x, 2.54x, ...), naming the scan and the units it looks like it is in."""
+    from pipeline.session import UNITS_TO_METRES
+
+    ref = sizes.get(session.reference_scan)
+    if not ref:
+        return
+    for scan in session.scans:
+        size = sizes.get(scan.name)
+        if not size or scan.name == session.reference_scan:
+            continue
+        ratio = size / ref
+        if 1.0 / SIZE_TOLERANCE <= ratio <= SIZE_TOLERANCE:
+            continue
+        factor = min(SIZE_SLIPS, key=lambda f: abs(np.log(max(ratio, 1.0 / ratio) / f)))
+        mpu = session.metres_per_unit / ratio
+        likely = min(UNITS_TO_METRES, key=lambda u: abs(np.log(mpu / UNITS_TO_METRES[u])))
+        raise InputError(scan.file, f"scan '{scan.name}' is about {factor:g}x {'larger' if ratio > 1 else 'smaller'}"
+                                    f" than the reference scan '{session.reference_scan}' ({size:.4g} against "
+                                    f"{ref:.4g} {session.units} across): it looks like it is in '{likely}', not "
+                                    f"'{session.units}' (all scans of a session share its units); fix its export")
+
+
+def frame_summary(frame: SubjectFrame, posables: bool, session: Session) -> str:
+    """The ingest summary's words on the frame: "posable's (fit within 0.03 deg, 123 mm), m" or what was found."""
+    if not posables:
+        return describe(frame, session.units)
+    fitted = fitted_frame(session)
+    if fitted is None:
+        return f"as given, {session.units} (no reference labels on three joints to fit)"
+    return f"posable's (fit within {fitted.angle_deg:.2g} deg, {fitted.offset_m * 1000:.0f} mm), {session.units}"

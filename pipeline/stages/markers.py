@@ -221,10 +221,27 @@ def _click_records(clicks: dict[int, np.ndarray], model: MarkerModel) -> list:
                          samples=0) for m, click in sorted(clicks.items())]
 
 
-def _hand_labels(session: Session, scan: ScanSpec) -> dict[str, np.ndarray]:
+def _hand_labels(session: Session, scan: ScanSpec, to_posable: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """A scan's hand labels in posable's frame, metres: through ``to_posable (4, 4)``, the transform ingest applied
+    to the scans (None: only the units)."""
     if scan.labels is None:
         return {}
-    return {k: v * session.metres_per_unit for k, v in read_labels(scan.labels, session.markerset).items()}
+    labels = read_labels(scan.labels, session.markerset)
+    if to_posable is None:
+        return {k: v * session.metres_per_unit for k, v in labels.items()}
+    return {k: to_posable[:3, :3] @ v + to_posable[:3, 3] for k, v in labels.items()}
+
+
+def _scanner_to_posable(layer: Path) -> np.ndarray | None:
+    """The scanner-to-posable matrix ingest recorded in a scan layer, None when it is only the units."""
+    from pipeline.usd.scans import read_scan_metadata
+
+    recorded = read_scan_metadata(layer).get("scannerToPosable")
+    if recorded is None:
+        return None
+    matrix = np.array(list(recorded), dtype=np.float64).reshape(4, 4)
+    scale = matrix[0, 0]
+    return None if np.array_equal(matrix, np.diag([scale, scale, scale, 1.0])) else matrix
 
 
 def run(context: StageContext) -> StageReport:
@@ -253,7 +270,8 @@ def run(context: StageContext) -> StageReport:
 
     # The reference scan first (its hand labels are what every other scan is labelled from), once.
     ref_found = _detect(MarkersJob(ref_spec, layout.scan_layer(ref_spec.name), model, None))
-    reference = reference_positions(ref_found.dots, _hand_labels(session, ref_spec), model)
+    to_posable = _scanner_to_posable(layout.scan_layer(ref_spec.name))
+    reference = reference_positions(ref_found.dots, _hand_labels(session, ref_spec, to_posable), model)
     others = [s for s in session.scans if s.name != ref_spec.name]
     jobs = [MarkersJob(s, layout.scan_layer(s.name), model, reference) for s in others]
     outcomes = context.executor.map(_detect, jobs, label=f"markers on {len(jobs)} scans")
@@ -277,7 +295,7 @@ def run(context: StageContext) -> StageReport:
         confidence, source = f.dots.confidence.copy(), np.array(["auto"] * n, dtype=object)
         if f.labels is not None:
             marker, doubtful = (a.copy() for a in new_marker[f.scan.name])
-        hand = _hand_labels(session, f.scan)
+        hand = _hand_labels(session, f.scan, to_posable)
         clicks: dict[int, np.ndarray] = {}
         if hand:  # a person's labels win: they replace whatever the labeller said
             on_dots, clicks = hand_labelled(f.dots, hand, model)

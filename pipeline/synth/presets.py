@@ -26,3 +26,7 @@ PRESETS = {
 }
 DEFAULT_PRESET = "quick"
 """The preset of ``posable synth`` and the demo when none is named."""
+
+FRAMES = ("posable", "studio")
+"""How ``posable synth --export`` writes the scans and labels: in posable's frame (metres, Y up, facing +Z), or as
+a studio's scanner would (``pipeline.synth.session.studio_transform``). The truth stays in posable's frame."""

@@ -37,11 +37,35 @@ from pipeline.synth import posing
 from pipeline.synth.markerplan import MARKER_COLOURS, MarkerPlacement, place_markers
 from pipeline.synth.motion import write_take
 from pipeline.synth.poseplan import SESSION_POSES, PlannedScan, heldout_poses, scan_plan
-from pipeline.synth.presets import DEFAULT_PRESET, PRESETS, Preset
+from pipeline.synth.presets import DEFAULT_PRESET, FRAMES, PRESETS, Preset
 from pipeline.synth.scanner import ScannerConfig, scan
 from pipeline.synth.subject import Subject, load_subject
 
 TRUTH_FORMAT = 1
+STUDIO_TURN_DEG = 35.0
+STUDIO_OFFSET_M = (0.5, -1.0, 1.0)
+"""The studio's scanner: Z up, millimetres, the subject turned 35 degrees about the vertical and its hips at this
+point of the scanner's frame, metres (1.5 m off the origin, 1 m above its floor)."""
+
+
+def studio_transform() -> np.ndarray:
+    """``(4, 4)``: posable's frame (metres) -> the studio scanner's (millimetres, Z up), column vectors."""
+    turn = np.radians(STUDIO_TURN_DEG)
+    c, s = np.cos(turn), np.sin(turn)
+    about_up = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # about posable's +Y
+    y_up_to_z_up = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    out = np.eye(4)
+    out[:3, :3] = 1000.0 * y_up_to_z_up @ about_up
+    out[:3, 3] = 1000.0 * np.array(STUDIO_OFFSET_M)
+    return out
+
+
+def _exported(points: np.ndarray, frame: str) -> np.ndarray:
+    """``points (N, 3)`` metres in posable's frame, as ``frame`` writes them (unchanged for posable's)."""
+    if frame == "posable":
+        return points
+    matrix = studio_transform()
+    return points @ matrix[:3, :3].T + matrix[:3, 3]
 
 
 NOISE_SIGMA = 0.0005
@@ -71,6 +95,7 @@ class ScanJob:
     config: ScannerConfig
     placement: MarkerPlacement
     painted: np.ndarray = field(repr=False)
+    frame: str = "posable"
 
 
 def _expected_dot_samples(config: ScannerConfig) -> float:
@@ -117,8 +142,9 @@ def _scan_one(job: ScanJob) -> dict[str, Any]:
 
     comments = (f"posable {__version__} virtual scanner", f"scan {job.plan.name}", f"dataset {job.plan.dataset}",
                 f"pitch_mm {job.config.pitch_horizontal * 1000:g} {job.config.pitch_vertical * 1000:g}",
-                "units m")
-    write_ply(job.root / "scans" / f"{job.plan.name}.ply", result.points, result.faces, result.colours, comments)
+                "units m" if job.frame == "posable" else "units mm")
+    write_ply(job.root / "scans" / f"{job.plan.name}.ply", _exported(result.points, job.frame), result.faces,
+              result.colours, comments)
 
     # Visibility and the clicked position of each painted dot, from the samples within its radius.
     counts = np.zeros(len(markers), dtype=np.int64)
@@ -161,15 +187,18 @@ def is_virtual_session(folder: str | os.PathLike[str]) -> bool:
 
 def synthesize(root: str | os.PathLike[str], preset: str = DEFAULT_PRESET, seed: int = 0,
                morph: dict[str, float] | None = None, executor: Executor | None = None,
-               only: tuple[str, ...] | None = None, force: bool = False) -> dict[str, Any]:
+               only: tuple[str, ...] | None = None, force: bool = False, frame: str = "posable") -> dict[str, Any]:
     """Write a complete virtual session into ``root``; returns a summary (sizes, marker counts).
 
     ``preset`` is ``"quick"`` or ``"paper"``; ``morph`` the subject's body shape
     (:func:`pipeline.synth.subject.parse_morph`). ``only`` restricts the scans to those names
     (the reference scan is always kept): a small session for tests. ``root`` must be new, empty or a virtual
     session (:func:`is_virtual_session`), whose files are replaced; anything else is someone's work and is refused
-    unless ``force``.
+    unless ``force``. ``frame``: :data:`FRAMES`, ``"studio"`` writes the scans, the hand labels and
+    ``units = "mm"`` as a studio's scanner would (:func:`studio_transform`); the truth stays in posable's frame.
     """
+    if frame not in FRAMES:
+        raise InputError("--export", f"unknown frame '{frame}' (known: {', '.join(FRAMES)})")
     if preset not in PRESETS:
         raise InputError("--preset", f"unknown preset '{preset}' (known: {', '.join(PRESETS)})")
     spec = PRESETS[preset]
@@ -191,19 +220,19 @@ def synthesize(root: str | os.PathLike[str], preset: str = DEFAULT_PRESET, seed:
     plan = [full_plan[i] for i in keep]
     heldout = heldout_poses(preset, spec.heldout, rng)
     # session.toml first: it records that the folder is synth's, so a rerun after a crash may write into it again.
-    _write_session_toml(out / "session.toml", preset, seed, subject, spec, plan)
+    _write_session_toml(out / "session.toml", preset, seed, subject, spec, plan, frame)
 
     jobs = []
     for i, planned in zip(keep, plan, strict=True):
         painted = np.array([planned.dataset == "reference" or planned.dataset in s for s in placement.sets])
-        jobs.append(ScanJob(out, i, planned, dict(subject.morph), seed, config, placement, painted))
+        jobs.append(ScanJob(out, i, planned, dict(subject.morph), seed, config, placement, painted, frame))
     outcomes = executor.map(_scan_one, jobs, label=f"scanning {len(jobs)} poses")
     if errors := failures(outcomes):
         raise errors[0]
     summaries = [o.value for o in outcomes]
 
     _write_markerset(out / "markerset.toml", placement, spec.dot_radius)
-    _write_reference_labels(out / "labels" / "reference.csv", placement, summaries[0])
+    _write_reference_labels(out / "labels" / "reference.csv", placement, summaries[0], frame)
     # Held-out poses and the motion take are motion capture: markers on both arms (docs/virtual-session.md).
     mocap = placement.with_mirrored_twins(subject.triangles, subject.mirror)
     _write_truth(out / "truth", preset, seed, subject, placement, mocap, plan, heldout, summaries[0]["joint_names"])
@@ -232,24 +261,25 @@ def _write_markerset(path: Path, placement: MarkerPlacement, dot_radius: float) 
     write_text_atomically(path, header + tomli_w.dumps(doc))
 
 
-def _write_reference_labels(path: Path, placement: MarkerPlacement, reference: dict[str, Any]) -> None:
+def _write_reference_labels(path: Path, placement: MarkerPlacement, reference: dict[str, Any],
+                            frame: str = "posable") -> None:
     """The reference scan's hand labels: every dot a person can see, where they would click it (the
     centre of its samples), even a dot cut by a hole (:data:`CLICKABLE_SAMPLES`)."""
     rows = ["label,x,y,z"]
     for m, label in enumerate(placement.labels):
         if reference["clickable"][m]:
-            x, y, z = reference["clicked"][m]
+            x, y, z = _exported(reference["clicked"][m][None], frame)[0]
             rows.append(f"{label},{x:.6f},{y:.6f},{z:.6f}")
     write_text_atomically(path, "\n".join(rows) + "\n")
 
 
 def _write_session_toml(path: Path, preset: str, seed: int, subject: Subject, spec: Preset,
-                        plan: list[PlannedScan]) -> None:
+                        plan: list[PlannedScan], frame: str = "posable") -> None:
     doc = {
         "format": 1,
         "name": f"virtual-{preset}-seed{seed}",
         "subject": "MakeHuman hm08 virtual subject (posable synth)",
-        "units": "m",
+        "units": "m" if frame == "posable" else "mm",
         "reference_scan": "reference",
         "markerset": "markerset.toml",
         "scanner": {"model": "posable virtual WB4 (4 heads)", "heads": 4,
@@ -258,7 +288,7 @@ def _write_session_toml(path: Path, preset: str, seed: int, subject: Subject, sp
                     "noise_mm": NOISE_SIGMA * 1000},
         "synth": {"preset": preset, "seed": seed, "morph": dict(sorted(subject.morph.items())),
                   "dot_radius_mm": spec.dot_radius * 1000,
-                  "posable": __version__},
+                  "posable": __version__} | ({} if frame == "posable" else {"frame": frame}),
         "scans": [{"name": s.name, "file": f"scans/{s.name}.ply", "dataset": s.dataset,
                    **({"labels": "labels/reference.csv"} if s.dataset == "reference" else {})} for s in plan],
         "poses": {name: {k: float(v) for k, v in pose.items()} for name, pose in SESSION_POSES.items()},

@@ -178,9 +178,12 @@ def payload_layer(surface_faces: NDArray[np.integer], variants: Sequence[PoseVar
 
 
 def interface_layer(asset_name: str, variants: Sequence[str], selection: str,
-                    extents: NDArray[np.floating], version: str) -> Any:
+                    extents: NDArray[np.floating], version: str,
+                    scanner_to_posable: NDArray[np.floating] | None = None) -> Any:
     """``asset.usda`` as an ``Sdf.Layer``: ``/Body`` with kind, assetInfo, extentsHint ``(2, 3)`` metres, the
-    lofted ``pose`` variant set with ``selection``, and the payload."""
+    lofted ``pose`` variant set with ``selection``, and the payload. ``scanner_to_posable (4, 4)``: the transform
+    ingest applied to the session's scans (scanner units in, metres out, column vectors), recorded as
+    ``customLayerData["scannerToPosable"]``, 16 doubles row-major."""
     from pxr import Gf, Kind, Sdf, Usd, UsdGeom, Vt
 
     if selection not in variants:
@@ -195,6 +198,10 @@ def interface_layer(asset_name: str, variants: Sequence[str], selection: str,
     UsdGeom.ModelAPI.Apply(body).SetExtentsHint(Vt.Vec3fArray([Gf.Vec3f(*e[0].tolist()), Gf.Vec3f(*e[1].tolist())]))
     layer = Sdf.Layer.CreateAnonymous(".usda")
     layer.TransferContent(stage.GetRootLayer())
+    if scanner_to_posable is not None:
+        data = dict(layer.customLayerData)
+        data["scannerToPosable"] = Vt.DoubleArray([float(v) for v in np.ravel(scanner_to_posable)])
+        layer.customLayerData = data
     spec = layer.GetPrimAtPath(ROOT)
     spec.payloadList.Prepend(Sdf.Payload(PAYLOAD))
     vset = Sdf.VariantSetSpec(spec, VARIANT_SET)

@@ -29,6 +29,8 @@ def scan_stage(name: str, points: np.ndarray, faces: np.ndarray, colours: np.nda
 
     stage, root = new_stage(name)
     for key, value in metadata.items():
+        if isinstance(value, list | tuple) and all(isinstance(v, float) for v in value):
+            value = Vt.DoubleArray(value)  # a matrix's 16 numbers (``scannerToPosable``)
         root.SetCustomDataByKey(f"posable:scan:{key}", value)
     mesh = UsdGeom.Mesh.Define(stage, root.GetPath().AppendChild("surface"))
     vt_points = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, dtype=np.float32))
@@ -56,3 +58,18 @@ def read_scan_layer(path) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str,
     colours = np.asarray(mesh.GetPrim().GetAttribute("posable:colourRGB8").Get(), dtype=np.uint8).reshape(-1, 3)
     metadata = dict(root.GetCustomData().get("posable", {}).get("scan", {}))
     return points, faces, colours, metadata
+
+
+def read_scan_metadata(path) -> dict[str, Any]:
+    """The ``posable:scan`` customData of a scan layer (ingest's record: source, units, ``scannerToPosable``
+    ``(16,)`` row-major, ``sizeInUnits``); empty when the layer is missing or unreadable. Reads no points."""
+    from pxr import Sdf
+
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path))  # not the registry's copy: the layer may just have been rewritten
+    except Exception:  # a missing or damaged layer: its writer rewrites it
+        return {}
+    if layer is None or not layer.defaultPrim:
+        return {}
+    prim = layer.GetPrimAtPath(f"/{layer.defaultPrim}")
+    return dict(prim.customData.get("posable", {}).get("scan", {})) if prim else {}
