@@ -173,10 +173,13 @@ def test_up_and_front_must_be_across(small_session: Path, tmp_path: Path) -> Non
 
 
 BONE_MM = 0.25
-"""The studio-frame build's bone translations against the posable-frame build's. Measured 0.134 mm: not the frame
-(its rotation is recovered to 0.026 degrees of the posable-frame fit's, which is snapped to the identity) but the
-solve stopping elsewhere in a flat valley (290 iterations against 271) once the inputs differ in their last
-float32 bits; bone lengths agree within 0.098 mm."""
+"""The studio-frame build's bone translations against the posable-frame build's. Measured 0.134 mm (bone lengths
+0.098 mm): the fit the studio's scans are moved by is the posable-frame session's fit (to 1e-12), which lies 0.026
+degrees and 12 cm from the identity that session is snapped to; the solve's valley is flat enough that this moves
+its stop (290 iterations against 271)."""
+SAME_FIT_MM = 1e-3
+"""The studio-frame build against the posable-frame session told ``up = "+y"`` (so its fit is applied, not snapped):
+the same transform, so only rounding differs. Measured 7e-5 mm for the bones, 4e-7 mm for the residual RMS."""
 RESIDUAL_MM = 0.01
 """The residual RMS and each scan's: measured within 0.0002 and 0.0006 mm."""
 COVERAGE_PERCENT = 0.1
@@ -194,6 +197,10 @@ def two_builds(small_session: Path, tmp_path_factory: pytest.TempPathFactory) ->
     synthesize(root / "studio", "quick", seed=0, only=SMALL_SCANS, frame="studio")
     build(small_session, root / "posable_asset", stages=END_TO_END)
     reports = build(root / "studio", root / "studio_asset", stages=END_TO_END)
+    fitted = _copy(small_session, root / "fitted")
+    toml = fitted / "session.toml"
+    toml.write_text(toml.read_text().replace('units = "m"\n', 'units = "m"\nup = "+y"\n'))
+    build(fitted, root / "fitted_asset", stages=END_TO_END[:3])
     return root / "posable_asset", root / "studio_asset", reports
 
 
@@ -216,6 +223,10 @@ def test_a_studio_session_builds_as_the_posable_one(two_builds) -> None:
     assert abs(a.report.rms_mm - b.report.rms_mm) < RESIDUAL_MM
     for scan, rms in a.report.residual_scan_mm.items():
         assert abs(rms - b.report.residual_scan_mm[scan]) < RESIDUAL_MM, scan
+
+    same = read_skeleton(studio.parent / "fitted_asset" / "rig" / "skeleton.usda")
+    assert np.abs(same.bone_translations - b.bone_translations).max() * 1000 < SAME_FIT_MM
+    assert abs(same.report.rms_mm - b.report.rms_mm) < SAME_FIT_MM / 100
 
 
 def test_a_studio_session_displaces_as_the_posable_one(two_builds) -> None:

@@ -81,6 +81,7 @@ def _ingest_one(job: IngestJob) -> dict:
         metadata["date"] = job.scan.date
     metadata["scannerToPosable"] = [float(v) for v in _matrix(job).ravel()]
     metadata["sizeInUnits"] = float(np.ptp(points, axis=0).max())
+    metadata["edgeInUnits"] = float(np.median(np.linalg.norm(points[faces[:, [1, 2, 0]]] - points[faces], axis=2)))
     if job.frame is None:  # posable's frame already: only the units, today's points bit for bit
         stage = scan_stage(job.scan.name, points * job.metres_per_unit, faces, colours, metadata)
     else:
@@ -117,7 +118,8 @@ def run(context: StageContext) -> StageReport:
     if errors := failures(outcomes):
         more = f" ({len(errors) - 1} more scans failed)" if len(errors) > 1 else ""
         raise InputError(errors[0].where, errors[0].what + more)
-    check_sizes(session, {job.scan.name: _recorded_size(job.layer) for job in jobs})
+    check_sizes(session, {job.scan.name: _recorded_size(job.layer) for job in jobs},
+                {job.scan.name: _recorded_size(job.layer, "edgeInUnits") for job in jobs})
     skipped = len(jobs) - len(todo)
     points = sum(o.value["points"] for o in outcomes)
     repairs = {o.value["scan"]: o.value["repairs"] for o in outcomes}
@@ -198,21 +200,24 @@ def fitted_frame(session: Session) -> SubjectFrame | None:
 
 SIZE_SLIPS = (10.0, 2.54, 25.4, 100.0, 1000.0)
 SIZE_TOLERANCE = 1.6
-"""A scan may be this many times larger or smaller than the reference scan (another pose, part of the body); the
-nearest unit slip, 2.54x, lies beyond it."""
+"""A scan may be this many times larger or smaller than the reference scan (another pose, part of the body), and
+its median edge (the scanner's pitch) as many times longer or shorter; the nearest unit slip, 2.54x, lies beyond."""
 
 
-def _recorded_size(layer: Path) -> float | None:
-    """The scan's largest extent in the session's units, as ingest recorded it (None: an older layer)."""
+def _recorded_size(layer: Path, key: str = "sizeInUnits") -> float | None:
+    """The scan's largest extent (or ``edgeInUnits``, its median edge) in the session's units, as ingest recorded it
+    (None: an older layer)."""
     from pipeline.usd.scans import read_scan_metadata
 
-    value = read_scan_metadata(layer).get("sizeInUnits")
+    value = read_scan_metadata(layer).get(key)
     return float(value) if value is not None else None
 
 
-def check_sizes(session: Session, sizes: dict[str, float | None]) -> None:
+def check_sizes(session: Session, sizes: dict[str, float | None], edges: dict[str, float | None] | None = None) -> None:
     """Refuse a scan whose size (its largest extent, in the declared units) disagrees with the reference scan's by
-    about a unit slip (10x, 2.54x, ...), naming the scan and the units it looks like it is in."""
+    about a unit slip (10x, 2.54x, ...), naming the scan and the units it looks like it is in. With ``edges`` (each
+    scan's median edge), only when its pitch disagrees the same way too: a scan of part of the body is smaller, but
+    the same scanner samples it at the same pitch."""
     from pipeline.session import UNITS_TO_METRES
 
     ref = sizes.get(session.reference_scan)
@@ -224,6 +229,10 @@ def check_sizes(session: Session, sizes: dict[str, float | None]) -> None:
             continue
         ratio = size / ref
         if 1.0 / SIZE_TOLERANCE <= ratio <= SIZE_TOLERANCE:
+            continue
+        edge, ref_edge = (edges or {}).get(scan.name), (edges or {}).get(session.reference_scan)
+        if edge and ref_edge and (1.0 / SIZE_TOLERANCE <= edge / ref_edge <= SIZE_TOLERANCE
+                                  or (edge > ref_edge) != (ratio > 1.0)):
             continue
         factor = min(SIZE_SLIPS, key=lambda f: abs(np.log(max(ratio, 1.0 / ratio) / f)))
         mpu = session.metres_per_unit / ratio
