@@ -20,11 +20,11 @@ from pipeline.errors import InputError
 from pipeline.session import UNITS_TO_METRES, load_session, read_labels
 from pipeline.stages.ingest import FRAME_SNAP_DEGREES, FRAME_SNAP_METRES, scanner_frame, template_joint_positions
 
-ROTATION_DEG = 1e-6
-"""Bound on the recovered rotation's error: the fit is closed form and equivariant, so only rounding is left
-(measured about 1e-12 degrees)."""
-TRANSLATION_M = 1e-9
-"""Bound on the recovered translation's error, metres (rounding of mm-sized coordinates, measured about 1e-13 m)."""
+ROTATION_DEG = 1e-9
+"""Bound on the recovered rotation's error (the angle of its skew part): the fit is closed form and equivariant, so
+only rounding is left: measured under 3e-14 degrees for all four cases."""
+TRANSLATION_M = 1e-12
+"""Bound on the recovered translation's error, metres: rounding, measured under 7e-16 m for all four cases."""
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -97,8 +97,9 @@ def test_a_known_similarity_is_recovered(reference_fit, case: str) -> None:
     move[:3, :3], move[:3, 3] = rotation / metres, offset / metres
     composed = found.matrix @ move
     residual = composed[:3, :3] @ truth.rotation.T
-    angle = np.degrees(np.arccos(np.clip((np.trace(residual) - 1) / 2, -1, 1)))
-    assert angle < ROTATION_DEG
+    skew = residual - residual.T
+    angle = np.degrees(np.arcsin(min(np.linalg.norm([skew[2, 1], skew[0, 2], skew[1, 0]]) / 2, 1.0)))
+    assert angle < ROTATION_DEG and np.trace(residual) > 2.9
     np.testing.assert_allclose(composed[:3, 3], truth.translation, rtol=0, atol=TRANSLATION_M)
     assert found.marker_scale / metres == pytest.approx(truth.marker_scale, rel=1e-9)
 
