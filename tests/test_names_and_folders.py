@@ -33,7 +33,7 @@ PATHS = {("synth", "session"), ("build", "session"), ("build", "asset"), ("evalu
 """Options that name a file or folder by its path (anywhere the user chooses)."""
 OTHER = {"preset", "seed", "morph", "workers", "scheduler", "wait", "force", "method", "robust", "markers", "hold",
          "frames", "chunk", "stitch", "no_normals", "count", "view", "width", "no_markers", "cage", "k", "edit",
-         "usdz"}
+         "usdz", "export"}
 """Options that name no file (numbers, choices, flags)."""
 
 

@@ -1,8 +1,10 @@
 """ingest (paper §2.1): each range scan of the session -> ``asset/scans/<scan>.usdc``.
 
-Reads the PLY/OBJ as the scanner wrote it, checks it, converts the declared units to metres
-and writes a ``Mesh`` with its vertex colours. Scans are independent and map through the
-executor; a bad scan fails alone (nothing is written for it) and the others still finish.
+Reads the PLY, OBJ or glTF as the scanner wrote it (vertex colours, or a texture sampled at the vertices), mends
+and counts its defects, moves it from the scanner's frame and units into posable's (metres, Y up, facing +Z: the
+transform fitted once per session to the reference scan's labels, :mod:`pipeline.core.subjectframe`), and writes a
+``Mesh`` with its vertex colours. Scans are independent and map through the executor; a bad scan fails alone
+(nothing is written for it) and the others still finish.
 """
 
 from __future__ import annotations
