@@ -182,3 +182,49 @@ def test_unwelded_views_within_reach_are_one_piece():
     assert len(np.unique(face_pieces(both_faces, len(both_points)))) == 2
     assert len(np.unique(face_pieces(both_faces, len(both_points), both_points, 0.03))) == 1
     assert repair_faces(both_points, both_faces, keep_largest_piece=True).dropped_faces == 0
+
+
+def test_a_piece_near_the_body_is_kept_a_far_one_dropped():
+    """``far``: a fragment beside the body (a hole's far rim) stays, a stool 1 m off goes."""
+    points, faces = _grid(12)  # 0 .. 0.11 m, reach 3 edges: 3 cm
+    fragment = points[[0, 1, 12]] + np.array([0.0, -0.05, 0.0])  # 4 cm below the grid: a piece of its own
+    stool = points[[0, 1, 12]] + np.array([0.0, 0.0, 1.0])
+    all_points = np.vstack([points, fragment, stool])
+    n = len(points)
+    all_faces = np.vstack([faces, [[n, n + 1, n + 2]], [[n + 3, n + 4, n + 5]]])
+    assert repair_faces(all_points, all_faces, keep_largest_piece=True).counts["smallPieces"] == 2
+    repair = repair_faces(all_points, all_faces, keep_largest_piece=True, far=0.05)
+    assert (repair.counts["smallPieceFaces"], repair.counts["smallPieces"]) == (1, 1)
+    np.testing.assert_array_equal(repair.faces, all_faces[:-1])
+
+
+def test_ingest_drops_a_grey_stool_never_a_marker_coloured_piece(tmp_path):
+    from pipeline.stages.ingest import checked_scan
+
+    points, faces = _grid(12)
+    stool = points[[0, 1, 12]] + np.array([0.0, 0.0, 1.0])
+    all_points = np.vstack([points, stool]) * 20  # a body-sized grid, 2.2 m across
+    all_faces = np.vstack([faces, [[len(points), len(points) + 1, len(points) + 2]]])
+    colours = np.full((len(all_points), 3), 128, np.uint8)
+    red = ((205, 30, 35),)
+    assert checked_scan(tmp_path / "s.ply", all_points, all_faces, colours, 1.0, "m", red).dropped_faces == 1
+    colours[-1] = (200, 40, 40)  # a red dot's sample on the stool: the piece stays
+    assert checked_scan(tmp_path / "s.ply", all_points, all_faces, colours, 1.0, "m", red).dropped_faces == 0
+    # in mm the stool is 20 m off, the gap 50 mm: still dropped
+    colours[-1] = 128
+    assert checked_scan(tmp_path / "s.ply", all_points * 1000, all_faces, colours, 0.001, "mm", red).dropped_faces == 1
+
+
+def test_the_pieces_rule_changes_nothing_on_the_virtual_session(small_session):
+    """Its scans' stray fragments (2-10 faces) lie 21-25 mm off the body, within PIECE_GAP_M: every face stays."""
+    from pipeline.formats.meshes import read_scan_mesh
+    from pipeline.session import load_session
+    from pipeline.stages.ingest import checked_scan
+
+    session = load_session(small_session)
+    palette = tuple(session.markerset.colours.values())
+    for scan in session.scans:
+        mesh = read_scan_mesh(scan.file)
+        repair = checked_scan(scan.file, mesh.points, mesh.faces, mesh.colours, 1.0, "m", palette)
+        assert repair.counts["smallPieceFaces"] == 0, scan.name
+        np.testing.assert_array_equal(repair.faces, repair_faces(mesh.points, mesh.faces).faces)

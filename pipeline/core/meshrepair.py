@@ -10,8 +10,9 @@ Defects, in the order they are mended (each face is counted under the first that
 - ``zeroAreaFaces``: collinear or coincident corners, within the coordinates' precision;
 - ``duplicateFaces``: the same three vertices as an earlier face, in any order or orientation;
 - ``smallPieceFaces``: faces of pieces other than the body, when :func:`repair_faces` is asked to keep only the
-  largest piece and the others are small (a turntable, a stool, a stray fragment); a piece is faces connected
-  through shared vertices or lying within :data:`PIECE_REACH_EDGES` median edges of each other;
+  largest piece and the others are small (a turntable, a stool, a stray fragment) and, when asked, far from it;
+  a piece is faces connected through shared vertices or lying within :data:`PIECE_REACH_EDGES` median edges of
+  each other;
 
 and, counted but not mended: ``nonManifoldEdges`` (edges of more than two kept faces) and
 ``unreferencedVertices`` (finite vertices no kept face uses, stray points included).
@@ -87,13 +88,14 @@ def face_pieces(faces: NDArray[np.int64], n_points: int, points: NDArray[np.floa
 
 
 def repair_faces(points: NDArray[np.float64], faces: NDArray[np.int64], keep_largest_piece: bool = False,
-                 must_keep: NDArray[np.int64] | None = None) -> MeshRepair:
+                 must_keep: NDArray[np.int64] | None = None, far: float = 0.0) -> MeshRepair:
     """The faces of a scan worth keeping, and what was wrong with the others.
 
     ``points (N, 3)`` in any units (NaN allowed), ``faces (F, 3)`` indices into ``points`` (checked in range by
     the caller). ``keep_largest_piece`` also drops the pieces other than the largest (by faces) when together
     they hold under :data:`SMALL_PIECE_FRACTION` of the faces; a piece holding a vertex of ``must_keep`` (say, a
-    marker dot's samples) is never dropped.
+    marker dot's samples) is never dropped, nor one with a vertex within ``far`` (the points' units) of the
+    largest piece's vertices (a fragment of the body beside a hole, not a stool).
     """
     points = np.asarray(points, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -129,6 +131,15 @@ def repair_faces(points: NDArray[np.float64], faces: NDArray[np.int64], keep_lar
         if len(sizes) > 1 and len(candidates) - sizes[largest] < SMALL_PIECE_FRACTION * len(candidates):
             keep_piece = np.zeros(len(sizes), dtype=bool)
             keep_piece[largest] = True
+            if far > 0:
+                from scipy.spatial import cKDTree
+
+                body = np.unique(kept_faces[piece == largest])
+                others = np.unique(kept_faces[piece != largest])
+                gap, _ = cKDTree(points[body]).query(points[others], distance_upper_bound=far)
+                near = np.zeros(len(points), dtype=bool)
+                near[others[gap <= far]] = True
+                keep_piece[np.unique(piece[near[kept_faces].any(axis=1)])] = True
             if must_keep is not None and len(must_keep):
                 on = np.zeros(len(points), dtype=bool)
                 on[np.asarray(must_keep, dtype=np.int64)] = True
@@ -177,10 +188,13 @@ def dropped_faces(counts: dict[str, int]) -> str:
 
 
 def repair_summary(repairs: list[dict[str, int]]) -> str:
-    """One line for a stage report, e.g. ``dropped 22 zero-area and 3 duplicate faces in 2 scans``; "" when
-    nothing was dropped."""
+    """One line for a stage report, e.g. ``dropped 22 zero-area and 3 duplicate faces in 2 scans``, or ``dropped 192
+    small-piece faces in 1 scan (1 piece apart from the body: a turntable, a stool)``; "" when nothing was
+    dropped."""
     totals = {key: sum(r.get(key, 0) for r in repairs) for key, _ in _DROPPED}
     if not (listed := dropped_faces(totals)):
         return ""
     scans = sum(1 for r in repairs if dropped_faces(r))
-    return f"dropped {listed} in {scans} scan{'s' if scans != 1 else ''}"
+    pieces = sum(r.get("smallPieces", 0) for r in repairs)
+    apart = f" ({pieces} piece{'s' if pieces != 1 else ''} apart from the body: a turntable, a stool)" if pieces else ""
+    return f"dropped {listed} in {scans} scan{'s' if scans != 1 else ''}{apart}"

@@ -26,6 +26,10 @@ BODY_SIZE_RANGE_M = (0.2, 4.0)
 """The largest extent of a scan of (part of) a person, metres; 100x off means wrong units."""
 MIN_BODY_POINTS = 50
 """Fewer vertices on usable faces than this cannot be a scan of (part of) a person."""
+PIECE_GAP_M = 0.05
+"""A piece other than the body is dropped only when none of its vertices lies within this of the body's (and the
+others hold under 10 % of the faces, :data:`pipeline.core.meshrepair.SMALL_PIECE_FRACTION`): a turntable or a stool,
+not a fragment of the body beside a hole (the virtual scans' lie 21-25 mm off)."""
 
 
 @dataclass(frozen=True)
@@ -37,12 +41,29 @@ class IngestJob:
     scanner: dict
     frame: tuple[float, ...] | None = None
     """The scanner-to-posable matrix, row-major ``(16,)`` (:func:`scanner_frame`); None: only the units."""
+    palette: tuple[tuple[int, int, int], ...] = ()
+    """The markerset's colours: a piece with a sample near one (a marker dot) is never dropped."""
+
+
+def marker_coloured(colours: np.ndarray, palette) -> np.ndarray:
+    """``(N,) bool``: samples within :data:`pipeline.core.markerfind.MAX_COLOUR_DISTANCE` of a palette colour, as
+    the marker stage's candidates are (:func:`pipeline.core.markerfind.classify_samples`), without its contrast
+    test: a superset of every dot's samples."""
+    from pipeline.core.markerfind import MAX_COLOUR_DISTANCE
+
+    out = np.zeros(len(colours), dtype=bool)
+    c = np.asarray(colours, dtype=np.float64)
+    for rgb in palette:
+        out |= np.linalg.norm(c - np.asarray(rgb, dtype=np.float64), axis=1) <= MAX_COLOUR_DISTANCE
+    return out
 
 
 def checked_scan(path: Path, points: np.ndarray, faces: np.ndarray, colours: np.ndarray | None,
-                 metres_per_unit: float, units: str) -> MeshRepair:
+                 metres_per_unit: float, units: str, palette=()) -> MeshRepair:
     """The scan's defects mended (:func:`pipeline.core.meshrepair.repair_faces`: the faces kept and a count per
-    defect); raise an InputError naming ``path`` if what is left cannot be a body (see docs/file-formats.md)."""
+    defect; pieces other than the body dropped when small and :data:`PIECE_GAP_M` off it, never one with a sample
+    of a ``palette`` colour); raise an InputError naming ``path`` if what is left cannot be a body (see
+    docs/file-formats.md)."""
     if len(points) == 0:
         raise InputError(path, "the scan has no vertices")
     if len(faces) == 0:
@@ -51,7 +72,9 @@ def checked_scan(path: Path, points: np.ndarray, faces: np.ndarray, colours: np.
         raise InputError(path, "the scan has no vertex colours (needed to find the markers)")
     if faces.min() < 0 or faces.max() >= len(points):
         raise InputError(path, f"face indices out of range 0..{len(points) - 1}")
-    repair = repair_faces(points, faces)
+    must_keep = np.flatnonzero(marker_coloured(colours, palette))
+    repair = repair_faces(points, faces, keep_largest_piece=True, must_keep=must_keep,
+                          far=PIECE_GAP_M / metres_per_unit)
     if len(repair.faces) == 0:
         raise InputError(path, f"no faces left: all {len(faces)} are defective ({dropped_faces(repair.counts)})")
     used = np.unique(repair.faces)
@@ -71,7 +94,8 @@ def _ingest_one(job: IngestJob) -> dict:
     from pipeline.usd.scans import scan_stage
 
     source = read_scan_mesh(job.scan.file)
-    repair = checked_scan(job.scan.file, source.points, source.faces, source.colours, job.metres_per_unit, job.units)
+    repair = checked_scan(job.scan.file, source.points, source.faces, source.colours, job.metres_per_unit, job.units,
+                          job.palette)
     like = stand_ins(source.points)  # a NaN vertex keeps its index, unreferenced, as a copy of a finite neighbour
     points, faces, colours = source.points[like], repair.faces, source.colours[like]
     metadata = {"name": job.scan.name, "dataset": job.scan.dataset, "source": job.scan.file.name,
@@ -80,7 +104,7 @@ def _ingest_one(job: IngestJob) -> dict:
     if job.scan.date:
         metadata["date"] = job.scan.date
     metadata["scannerToPosable"] = [float(v) for v in _matrix(job).ravel()]
-    metadata["sizeInUnits"] = float(np.ptp(points, axis=0).max())
+    metadata["sizeInUnits"] = float(np.ptp(points[np.unique(faces)], axis=0).max())  # the body's: no turntable
     metadata["edgeInUnits"] = float(np.median(np.linalg.norm(points[faces[:, [1, 2, 0]]] - points[faces], axis=2)))
     if job.frame is None:  # posable's frame already: only the units, today's points bit for bit
         stage = scan_stage(job.scan.name, points * job.metres_per_unit, faces, colours, metadata)
@@ -111,8 +135,9 @@ def run(context: StageContext) -> StageReport:
                "pitchVerticalMm": session.scanner.pitch_vertical_mm}
     found, posables = scanner_frame(session)
     frame = None if posables else tuple(float(v) for v in found.matrix.ravel())
+    palette = tuple(tuple(int(c) for c in rgb) for rgb in session.markerset.colours.values())
     jobs = [IngestJob(scan, context.layout.scan_layer(scan.name), session.units, session.metres_per_unit, scanner,
-                      frame) for scan in session.scans]
+                      frame, palette) for scan in session.scans]
     todo = [job for job in jobs if not layer_is_current(job.layer, _provenance(job))]
     outcomes = context.executor.map(_ingest_one, todo, label=f"ingest {len(todo)} scans")
     if errors := failures(outcomes):
