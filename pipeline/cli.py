@@ -438,7 +438,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="body shape, MakeHuman macros in [0, 1], e.g. muscle=0.8,weight=0.3")
     p.add_argument("--export", choices=FRAMES, default=FRAMES[0],
                    help="posable: scans in posable's frame (metres, Y up); studio: as a studio's scanner writes "
-                        "them (Z up, millimetres, turned 35 degrees, 1.5 m off the origin); truth/ stays in posable's")
+                        "them (textured OBJ on a turntable, Z up, millimetres, turned 35 degrees, 1.5 m off the "
+                        "origin); truth/ stays in posable's")
     force(p, "SESSION")
     workers(p)
 

@@ -3,12 +3,14 @@
 The kernel (:mod:`pipeline.core.subjectframe`) is checked on a virtual session's reference labels moved into known
 random frames: the fit is equivariant, so the transform found in the moved frame, composed with the move, is the one
 found in posable's frame. The end-to-end test builds the small virtual session written as a studio's scanner would
-(Z up, mm, turned 35 degrees, 1.5 m off) and compares its rig with the posable-frame build's.
+(Z up, mm, turned 35 degrees, 1.5 m off; textured OBJ scans standing on a turntable) and compares its rig with the
+posable-frame build's.
 """
 
 from __future__ import annotations
 
 import shutil
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -174,17 +176,18 @@ def test_up_and_front_must_be_across(small_session: Path, tmp_path: Path) -> Non
 
 
 BONE_MM = 0.25
-"""The studio-frame build's bone translations against the posable-frame build's. Measured 0.134 mm (bone lengths
-0.098 mm): the fit the studio's scans are moved by is the posable-frame session's fit (to 1e-12), which lies 0.026
-degrees and 12 cm from the identity that session is snapped to; the solve's valley is flat enough that this moves
-its stop (290 iterations against 271)."""
+"""The studio-frame build (textured OBJ scans on a turntable) against the posable-frame build (PLY): the bone
+translations. Measured 0.134 mm (bone lengths 0.098 mm): the fit the studio's scans are moved by is the
+posable-frame session's fit (to 1e-12), which lies 0.026 degrees and 12 cm from the identity that session is snapped
+to; the solve's valley is flat enough that this moves its stop (290 iterations against 271)."""
 SAME_FIT_MM = 1e-3
 """The studio-frame build against the posable-frame session told ``up = "+y"`` (so its fit is applied, not snapped):
-the same transform, so only rounding differs. Measured 7e-5 mm for the bones, 4e-7 mm for the residual RMS."""
+the same transform, so only rounding differs. Measured 5e-5 mm for the bones, 7e-7 mm for the residual RMS."""
 RESIDUAL_MM = 0.01
 """The residual RMS and each scan's: measured within 0.0002 and 0.0006 mm."""
 COVERAGE_PERCENT = 0.1
-"""Each displacement atlas's coverage, percentage points: measured within 0.083."""
+"""Each displacement atlas's coverage, percentage points: measured within 0.085 (the turntable's vertices stay in the
+scan layers, unreferenced)."""
 END_TO_END = ("ingest", "markers", "solve", "template", "displace")
 
 
@@ -249,3 +252,60 @@ def test_the_asset_records_the_transform() -> None:
     np.testing.assert_array_equal(np.array(list(layer.customLayerData["scannerToPosable"])).reshape(4, 4), matrix)
     assert "scannerToPosable" not in dict(interface_layer("t", ["neutral"], "neutral", np.zeros((2, 3)), "0")
                                           .customLayerData)
+
+
+def test_the_studio_export_is_textured_obj_on_a_turntable(two_builds, small_session: Path) -> None:
+    """Each scan a textured OBJ (+ MTL + PNG) in mm, Z up, turned: the posable-frame scan moved by
+    :func:`studio_transform`, plus a grey disc 0.5 m across, 10 cm below the lowest sample, a piece of its own."""
+    from pipeline.formats.meshes import read_scan_mesh
+    from pipeline.formats.ply import read_ply
+    from pipeline.synth.session import studio_transform
+    from pipeline.synth.textured import TURNTABLE_SEGMENTS
+
+    root = two_builds[1].parent / "studio"
+    doc = tomllib.loads((root / "session.toml").read_text())
+    assert doc["units"] == "mm"
+    move = studio_transform()
+    table = 2 * TURNTABLE_SEGMENTS + 2
+    for scan in doc["scans"]:
+        name = scan["name"]
+        assert scan["file"] == f"scans/{name}.obj"
+        assert (root / "scans" / f"{name}.mtl").is_file() and (root / "scans" / f"{name}_0.png").is_file()
+        mesh = read_scan_mesh(root / scan["file"])
+        points, faces, colours, _ = read_ply(small_session / "scans" / f"{name}.ply")
+        np.testing.assert_allclose(mesh.points[:-table], np.asarray(points, np.float64) @ move[:3, :3].T + move[:3, 3],
+                                   rtol=0, atol=1e-3)  # mm: the PLY's float32 metres
+        np.testing.assert_array_equal(mesh.faces[: len(faces)], faces)
+        used = np.unique(faces)  # a vertex on no face has no texture to sample
+        assert np.abs(mesh.colours[used].astype(int) - colours[used].astype(int)).max() <= 1
+        disc = mesh.points[-table:]
+        top = disc[:TURNTABLE_SEGMENTS]
+        assert np.ptp(top[:, 2]) < 1e-4  # level in the scanner's Z (the OBJ's 9 digits: 1e-5 mm)
+        np.testing.assert_allclose(np.linalg.norm(top[:, :2] - disc[-2, :2], axis=1), 500.0, rtol=0, atol=1e-4)
+        assert disc[:, 2].max() == pytest.approx(mesh.points[:-table, 2].min() - 100.0, abs=1e-4)
+        assert (mesh.colours[-table:] == 128).all() and len(mesh.faces) == len(faces) + 4 * TURNTABLE_SEGMENTS
+
+
+def test_the_turntable_is_dropped_and_every_dot_kept(two_builds) -> None:
+    """Ingest drops each scan's turntable (one piece, its faces), says so, and keeps every marker dot: the markers
+    stage labels as many markers on each scan, the same ones, as on the posable-frame (PLY) build."""
+    from pipeline.synth.textured import TURNTABLE_SEGMENTS
+    from pipeline.usd.markers import read_markers
+    from pipeline.usd.scans import read_scan_metadata
+
+    posable, studio, reports = two_builds
+    faces = 4 * TURNTABLE_SEGMENTS
+    scans = ("reference", *SMALL_SCANS)
+    assert (f"dropped {len(scans) * faces} small-piece faces in {len(scans)} scans ({len(scans)} pieces apart from "
+            "the body" in reports[0].summary)
+    for scan in scans:
+        repairs = read_scan_metadata(studio / "scans" / f"{scan}.usdc")["repairs"]
+        assert (repairs["smallPieceFaces"], repairs["smallPieces"]) == (faces, 1), scan
+        assert reports[0].details["repairs"][scan]["smallPieceFaces"] == faces
+        assert read_scan_metadata(posable / "scans" / f"{scan}.usdc")["repairs"]["smallPieceFaces"] == 0
+
+        def labelled(asset: Path, name: str = scan) -> list[str]:
+            return sorted(r.label for r in read_markers(asset / "scans" / f"{name}.markers.usda")
+                          if r.status == "labelled")
+
+        assert labelled(studio) == labelled(posable) and len(labelled(posable)) > 0, scan

@@ -3,7 +3,8 @@ unchanged (pipeline/formats/textures.py, pipeline/formats/meshes.py; docs/design
 
 The virtual session's PLY scans carry vertex colours; here they are rewritten as textured files whose texture
 reproduces those colours at every face corner (each triangle its own 4 x 4 texel cell, one 2 x 2 block a corner,
-so a bilinear sample at the block's first texel centre sees that colour only), and read back."""
+so a bilinear sample at the block's first texel centre sees that colour only: :mod:`pipeline.synth.textured`, which
+``posable synth --export studio`` writes with), and read back."""
 
 from __future__ import annotations
 
@@ -19,8 +20,7 @@ import tomli_w
 from pipeline.errors import InputError
 from pipeline.formats.meshes import read_scan_mesh
 from pipeline.formats.ply import read_ply
-
-CELL = 4
+from pipeline.synth.textured import atlas, write_textured_obj
 
 
 def _write_image(path, pixels: np.ndarray) -> None:
@@ -31,49 +31,6 @@ def _write_image(path, pixels: np.ndarray) -> None:
     assert out.open(str(path), oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], dtype))
     assert out.write_image(np.ascontiguousarray(pixels))
     out.close()
-
-
-def atlas(faces: np.ndarray, colours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(image (H, W, 3) uint8, corner_uv (F, 3, 2))``: triangle f's corner k has colour ``colours[faces[f, k]]``
-    at its UV."""
-    n = len(faces)
-    cols = int(np.ceil(np.sqrt(n)))
-    rows = int(np.ceil(n / cols))
-    h, w = rows * CELL, cols * CELL
-    image = np.zeros((h, w, 3), np.uint8)
-    f = np.arange(n)
-    x0, y0 = (f % cols) * CELL, (f // cols) * CELL
-    offsets = ((0, 0), (2, 0), (0, 2))  # corner k's 2 x 2 block in the cell
-    uv = np.zeros((n, 3, 2))
-    for k, (dx, dy) in enumerate(offsets):
-        for ex in (0, 1):
-            for ey in (0, 1):
-                image[y0 + dy + ey, x0 + dx + ex] = colours[faces[:, k]]
-        uv[:, k, 0] = (x0 + dx + 0.5) / w
-        uv[:, k, 1] = 1.0 - (y0 + dy + 0.5) / h
-    return image, uv
-
-
-def write_textured_obj(path, points, faces, colours, materials: int = 1) -> None:
-    """``path`` (.obj) with ``path.mtl`` and one PNG per material; faces split among the materials in turn."""
-    image, uv = atlas(faces, colours)
-    stem = path.stem
-    mtl = []
-    for m in range(materials):
-        _write_image(path.parent / f"{stem}_{m}.png", image)
-        mtl.append(f"newmtl skin{m}\nKd 1 1 1\nmap_Kd -s 1 1 1 {stem}_{m}.png\n")
-    (path.parent / f"{stem}.mtl").write_text("".join(mtl))
-    lines = [f"mtllib {stem}.mtl"]
-    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in points]
-    lines += [f"vt {u:.9g} {v:.9g}" for u, v in uv.reshape(-1, 2)]
-    part = np.arange(len(faces)) % materials
-    for m in range(materials):
-        lines.append(f"usemtl skin{m}")
-        for i in np.flatnonzero(part == m):
-            a, b, c = faces[i] + 1
-            t = 3 * i + 1
-            lines.append(f"f {a}/{t} {b}/{t + 1} {c}/{t + 2}")
-    path.write_text("\n".join(lines) + "\n")
 
 
 @pytest.fixture(scope="module")

@@ -29,4 +29,5 @@ DEFAULT_PRESET = "quick"
 
 FRAMES = ("posable", "studio")
 """How ``posable synth --export`` writes the scans and labels: in posable's frame (metres, Y up, facing +Z), or as
-a studio's scanner would (``pipeline.synth.session.studio_transform``). The truth stays in posable's frame."""
+a studio's scanner would (``pipeline.synth.session.studio_transform``: textured OBJ scans on a turntable,
+:mod:`pipeline.synth.textured`). The truth stays in posable's frame."""

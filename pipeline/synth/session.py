@@ -4,7 +4,8 @@ Writes into ``SESSION/``::
 
     session.toml     scanner, units, the scans and their data sets, named poses
     markerset.toml   label, colour and joint of every marker
-    scans/*.ply      one binary PLY with vertex colours per scan (all four views)
+    scans/*.ply      one binary PLY with vertex colours per scan (all four views); with ``--export studio`` a
+                     textured OBJ (+ MTL + PNG) in the studio scanner's frame, standing on a turntable
     labels/reference.csv   the dots a person would click once, on the reference scan
     motion/<take>.bvh, .trc  a few seconds of upper-body motion (:mod:`pipeline.synth.motion`)
     truth/           never read by the pipeline, only by ``posable evaluate`` (docs/file-formats.md)
@@ -40,6 +41,7 @@ from pipeline.synth.poseplan import SESSION_POSES, PlannedScan, heldout_poses, s
 from pipeline.synth.presets import DEFAULT_PRESET, FRAMES, PRESETS, Preset
 from pipeline.synth.scanner import ScannerConfig, scan
 from pipeline.synth.subject import Subject, load_subject
+from pipeline.synth.textured import turntable, write_textured_obj
 
 TRUTH_FORMAT = 1
 STUDIO_TURN_DEG = 35.0
@@ -143,8 +145,14 @@ def _scan_one(job: ScanJob) -> dict[str, Any]:
     comments = (f"posable {__version__} virtual scanner", f"scan {job.plan.name}", f"dataset {job.plan.dataset}",
                 f"pitch_mm {job.config.pitch_horizontal * 1000:g} {job.config.pitch_vertical * 1000:g}",
                 "units m" if job.frame == "posable" else "units mm")
-    write_ply(job.root / "scans" / f"{job.plan.name}.ply", _exported(result.points, job.frame), result.faces,
-              result.colours, comments)
+    if job.frame == "posable":
+        write_ply(job.root / "scans" / f"{job.plan.name}.ply", result.points, result.faces, result.colours, comments)
+    else:  # as a studio hands it over: textured OBJ, the turntable under the subject, in the scanner's frame
+        table_points, table_faces, table_colours = turntable(result.points)
+        write_textured_obj(job.root / "scans" / f"{job.plan.name}.obj",
+                           _exported(np.vstack([result.points, table_points]), job.frame),
+                           np.vstack([result.faces, table_faces + len(result.points)]),
+                           np.vstack([result.colours, table_colours]), comments=(*comments, "turntable last"))
 
     # Visibility and the clicked position of each painted dot, from the samples within its radius.
     counts = np.zeros(len(markers), dtype=np.int64)
@@ -195,7 +203,8 @@ def synthesize(root: str | os.PathLike[str], preset: str = DEFAULT_PRESET, seed:
     (the reference scan is always kept): a small session for tests. ``root`` must be new, empty or a virtual
     session (:func:`is_virtual_session`), whose files are replaced; anything else is someone's work and is refused
     unless ``force``. ``frame``: :data:`FRAMES`, ``"studio"`` writes the scans, the hand labels and
-    ``units = "mm"`` as a studio's scanner would (:func:`studio_transform`); the truth stays in posable's frame.
+    ``units = "mm"`` as a studio's scanner would (:func:`studio_transform`), each scan a textured OBJ with a
+    turntable under the subject (:mod:`pipeline.synth.textured`); the truth stays in posable's frame.
     """
     if frame not in FRAMES:
         raise InputError("--export", f"unknown frame '{frame}' (known: {', '.join(FRAMES)})")
@@ -289,7 +298,8 @@ def _write_session_toml(path: Path, preset: str, seed: int, subject: Subject, sp
         "synth": {"preset": preset, "seed": seed, "morph": dict(sorted(subject.morph.items())),
                   "dot_radius_mm": spec.dot_radius * 1000,
                   "posable": __version__} | ({} if frame == "posable" else {"frame": frame}),
-        "scans": [{"name": s.name, "file": f"scans/{s.name}.ply", "dataset": s.dataset,
+        "scans": [{"name": s.name, "file": f"scans/{s.name}.{'ply' if frame == 'posable' else 'obj'}",
+                   "dataset": s.dataset,
                    **({"labels": "labels/reference.csv"} if s.dataset == "reference" else {})} for s in plan],
         "poses": {name: {k: float(v) for k, v in pose.items()} for name, pose in SESSION_POSES.items()},
     }
