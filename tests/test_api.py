@@ -98,3 +98,9 @@ def test_verbose_logs_each_item_an_executor_finishes(caplog):
         SerialExecutor().map(check, [1, -2], label="checking")
     assert [r.getMessage() for r in caplog.records] == ["checking: item 1 of 2 done",
                                                        "checking: item 2 of 2 refused: item-2: negative"]
+
+
+def test_every_folder_of_the_package_is_a_package():
+    # setuptools installs only folders with an __init__.py: a namespace folder works in an editable install only.
+    folders = {p.parent for p in (ROOT / "pipeline").rglob("*.py") if "__pycache__" not in p.parts}
+    assert sorted(str(f.relative_to(ROOT)) for f in folders if not (f / "__init__.py").is_file()) == []
