@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections import deque
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -71,6 +72,24 @@ def _draw_net(image: NDArray[np.uint8], camera, points: NDArray[np.float64], fac
                           depth_tolerance=_NET_DEPTH_TOLERANCE)
 
 
+def posed_example_cage(layout: Any, scan: str, needs: tuple[Path, str]) -> tuple[Any, NDArray[np.float64]]:
+    """The asset's cage (``template/cage.usda``, read) and its control points ``(C, 3)`` metres posed in ``scan``'s
+    solved pose; ``needs``: one more input the picture reads and the stage that writes it, checked with the cage
+    and the rig (an InputError names the first that is missing, or a scan without a solved pose)."""
+    from pipeline.core.cage import posed_cage
+    from pipeline.usd.cage import read_cage
+    from pipeline.usd.skeleton import read_skeleton
+
+    for path, stage in ((layout.cage_layer, "template"), (layout.skeleton_layer, "solve"), needs):
+        if not path.is_file():
+            raise InputError(path, f"missing: run the {stage} stage first")
+    cage = read_cage(layout.cage_layer)
+    poses = read_skeleton(layout.skeleton_layer).poses
+    if scan not in poses:
+        raise InputError(layout.skeleton_layer, f"no solved pose for scan '{scan}'")
+    return cage, posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, poses[scan].frames)
+
+
 def cage_picture(asset_dir: str | Path, scan: str, view: str = "front", width: int = 1200) -> NDArray[np.uint8]:
     """The cage in ``scan``'s pose: ``(H, W, 3) uint8``, scan and net on the left, limit surface and net on the right.
 
@@ -78,24 +97,13 @@ def cage_picture(asset_dir: str | Path, scan: str, view: str = "front", width: i
     :data:`pipeline.pictures.render.VIEWS`; ``width``: pixels of the whole picture (each panel is half).
     """
     from pipeline.asset import AssetLayout
-    from pipeline.core.cage import posed_cage
     from pipeline.core.subdivision import Subdivision
-    from pipeline.usd.cage import read_cage
     from pipeline.usd.scans import read_scan_layer
-    from pipeline.usd.skeleton import read_skeleton
 
     if view not in VIEWS:
         raise InputError("--view", f"unknown view '{view}' (known: {', '.join(VIEWS)})")
     layout = AssetLayout(Path(asset_dir).resolve())
-    for path, stage in ((layout.cage_layer, "template"), (layout.skeleton_layer, "solve"),
-                        (layout.scan_layer(scan), "ingest")):
-        if not path.is_file():
-            raise InputError(path, f"missing: run the {stage} stage first")
-    cage = read_cage(layout.cage_layer)
-    poses = read_skeleton(layout.skeleton_layer).poses
-    if scan not in poses:
-        raise InputError(layout.skeleton_layer, f"no solved pose for scan '{scan}'")
-    points = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, poses[scan].frames)
+    cage, points = posed_example_cage(layout, scan, (layout.scan_layer(scan), "ingest"))
     scan_points, scan_faces, scan_colours, _ = read_scan_layer(layout.scan_layer(scan))
 
     subdivision = Subdivision(np.full(len(cage.faces), 4), cage.faces.ravel(), len(points))

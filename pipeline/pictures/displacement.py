@@ -95,21 +95,12 @@ def example_surface(asset_dir: str | Path, scan: str) -> dict[str, np.ndarray]:
     """One example on its posed template at the atlas level: ``positions``, ``normals`` (N_L, 3), ``triangles``
     (T, 3), ``displacement`` (N_L,) metres and ``measured`` (N_L,) bool, read from the asset."""
     from pipeline.asset import AssetLayout
-    from pipeline.core.cage import posed_cage
     from pipeline.core.subdivision import Subdivision
     from pipeline.formats.exr import read_atlas
-    from pipeline.usd.cage import read_cage
-    from pipeline.usd.skeleton import read_skeleton
+    from pipeline.pictures.cage import posed_example_cage
 
     layout = AssetLayout(Path(asset_dir).resolve())
-    for path, stage in ((layout.cage_layer, "template"), (layout.skeleton_layer, "solve"),
-                        (layout.displacement_texture(scan), "displace")):
-        if not path.is_file():
-            raise InputError(path, f"missing: run the {stage} stage first")
-    cage = read_cage(layout.cage_layer)
-    poses = read_skeleton(layout.skeleton_layer).poses
-    if scan not in poses:
-        raise InputError(layout.skeleton_layer, f"no solved pose for scan '{scan}'")
+    cage, points = posed_example_cage(layout, scan, (layout.displacement_texture(scan), "displace"))
     d_grids, c_grids, meta = read_atlas(layout.displacement_texture(scan))
     subdivision = Subdivision(np.full(len(cage.faces), 4), cage.faces.ravel(), len(cage.points))
     grids = subdivision.face_grids(meta.level)
@@ -121,7 +112,6 @@ def example_surface(asset_dir: str | Path, scan: str) -> dict[str, np.ndarray]:
     covered = np.zeros(n, dtype=bool)
     d[grids.ravel()] = d_grids.ravel()
     covered[grids.ravel()] = c_grids.ravel() > 0.5
-    points = posed_cage(cage.points, cage.joint_indices, cage.joint_weights, cage.bind, poses[scan].frames)
     positions, normals, quads = subdivision.limit(points, meta.level)
     normals = np.nan_to_num(normals)
     triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
