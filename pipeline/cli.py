@@ -1,4 +1,4 @@
-"""The ``posable`` command line: one subcommand per stage (ARCHITECTURE §6).
+"""The ``posable`` command line: one subcommand per stage (docs/design.md, "Command line").
 
 Exit status: 0 success, 1 internal error, 2 bad input (one line naming the file and what is
 wrong, no traceback), 3 the asset is busy with another posable run.

@@ -56,7 +56,6 @@ from pipeline.asset import (
     AssetLayout,
     Provenance,
     asset_lock,
-    checked_name,
     file_digest,
     layer_identity,
     layer_is_current,
@@ -470,8 +469,8 @@ def make_plan(asset: str | os.PathLike[str], motion_path: str | os.PathLike[str]
     from pipeline.usd.cage import read_cage
 
     take = options.take
-    checked_name(take, "--take")
     layout, _ = open_asset(asset)
+    folder = layout.anim_dir(take)  # refuses a take name that is not a name (pipeline.asset.checked_name)
     settings = asset_settings(layout)
     motion_path = Path(motion_path)
     if not motion_path.is_file():
@@ -515,7 +514,6 @@ def make_plan(asset: str | os.PathLike[str], motion_path: str | os.PathLike[str]
     elif options.frames is None:
         stitch = (take_first, take_last)
 
-    folder = layout.anim_dir(take)
     tasks = []
     for a, b in ranges:
         i, j = a - take_first, b - take_first + 1

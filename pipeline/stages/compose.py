@@ -71,9 +71,8 @@ class ComposeConfig:
     usdz: bool = False
 
     def __post_init__(self) -> None:
+        # The edit's name is checked where it becomes a folder (AssetLayout.edit_dir); a selection only looks one up.
         checked_name(self.selection, "--selection", identifier=True)
-        if self.edit_name is not None:
-            checked_name(self.edit_name, "--as")
 
     def as_dict(self) -> dict[str, Any]:
         """The provenance stamp's config: every field."""
@@ -94,7 +93,7 @@ class PoseToBake:
 def output_folder(layout: AssetLayout, config: ComposeConfig) -> Path:
     """Where the stage writes: the asset folder, or ``edits/<edit_name>/`` for an edited body."""
     if config.edits or config.girth is not None:
-        if not config.edit_name:
+        if config.edit_name is None:
             raise InputError("--as", "an edited body needs a name for its folder (posable compose --as NAME)")
         return layout.edit_dir(config.edit_name)
     return layout.root

@@ -33,6 +33,7 @@ from pipeline.errors import InputError
 from pipeline.executor import Executor, SerialExecutor, failures
 from pipeline.formats.arrays import write_npz
 from pipeline.formats.ply import write_ply
+from pipeline.session import SESSION_FILE
 from pipeline.specs.poses import POSE_PARAMETERS
 from pipeline.synth import posing
 from pipeline.synth.markerplan import MARKER_COLOURS, MarkerPlacement, place_markers
@@ -185,7 +186,7 @@ def _scan_one(job: ScanJob) -> dict[str, Any]:
 def is_virtual_session(folder: str | os.PathLike[str]) -> bool:
     """True for a folder ``posable synth`` wrote: its ``session.toml`` records the synth run (a ``[synth]`` table
     with the ``posable`` version), whatever the folder is called."""
-    path = Path(folder) / "session.toml"
+    path = Path(folder) / SESSION_FILE
     try:
         record = tomllib.loads(path.read_text(encoding="utf-8")).get("synth")
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
@@ -229,7 +230,7 @@ def synthesize(root: str | os.PathLike[str], preset: str = DEFAULT_PRESET, seed:
     plan = [full_plan[i] for i in keep]
     heldout = heldout_poses(preset, spec.heldout, rng)
     # session.toml first: it records that the folder is synth's, so a rerun after a crash may write into it again.
-    _write_session_toml(out / "session.toml", preset, seed, subject, spec, plan, frame)
+    _write_session_toml(out / SESSION_FILE, preset, seed, subject, spec, plan, frame)
 
     jobs = []
     for i, planned in zip(keep, plan, strict=True):
